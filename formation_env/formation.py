@@ -1,0 +1,251 @@
+"""Leader path, formation shapes and the local-to-global references (eqs 23-26).
+
+The formation is a frame that moves along the leader path: its origin is the leader's axle
+midpoint ``p(t)`` and its x-axis the path tangent ``theta_r``.  Robot ``i`` holds a slot at offset
+``o_i`` in that frame (eq 23: ``P_global = R(theta_ref) P_loc + P_ref``), so its axle midpoint
+must follow ``p(t) + R(theta_r) o_i(t)``.  Every robot's reference is the *unicycle* that drives
+along its own slot curve, with the reference point ``d`` ahead; this makes each reference
+kinematically consistent, ``dq_r/dt = S(theta_r) v_r`` (erratum 8), and its heading, speeds and
+their rates come analytically from the curve's derivatives.  Eq (24)'s heading from position
+differences and eq (26)'s velocity recovery are replaced by this exact construction (errata 9, 10).
+
+Paths are callables of time returning ``(p, p', p'', p''', p'''')``, each ``(..., 2)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SHAPES = ("line_abreast", "column", "wedge", "diamond", "custom")
+MIN_SPEED = 1e-6  # m/s: floor for the curve speed when reading a heading off it
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _dot(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _rot(theta, vec):
+    """``R(theta) vec`` for planar vectors, ``theta`` broadcast against ``vec[..., 0]``."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]], -1)
+
+
+def _perp(vec):
+    """``J vec``: rotate by +90 degrees."""
+    return np.stack([-vec[..., 1], vec[..., 0]], -1)
+
+
+# --- Paths ---------------------------------------------------------------------------------------
+
+
+class LinePath:
+    """Straight line from ``start`` at ``heading`` and constant ``speed``."""
+
+    def __init__(self, start, heading, speed, length):
+        self.start = np.asarray(start, dtype=float)
+        self.direction = np.array([np.cos(heading), np.sin(heading)])
+        self.speed = float(speed)
+        self.duration = float(length) / self.speed
+
+    def __call__(self, t):
+        t = np.asarray(t, dtype=float)[..., None]
+        zero = np.zeros(t.shape[:-1] + (2,))
+        vel = np.broadcast_to(self.speed * self.direction, zero.shape)
+        return self.start + t * vel, vel.copy(), zero, zero.copy(), zero.copy()
+
+
+class CirclePath:
+    """Circle about ``centre`` of ``radius``, from angle ``phase``, counter-clockwise if
+    ``speed > 0``, for ``turns`` revolutions."""
+
+    def __init__(self, centre, radius, speed, phase=0.0, turns=1.0):
+        self.centre = np.asarray(centre, dtype=float)
+        self.radius = float(radius)
+        self.rate = float(speed) / self.radius
+        self.phase = float(phase)
+        self.duration = 2.0 * np.pi * float(turns) / abs(self.rate)
+
+    def __call__(self, t):
+        phi = self.phase + self.rate * np.asarray(t, dtype=float)
+        radial = np.stack([np.cos(phi), np.sin(phi)], -1)
+        tangent = _perp(radial)
+        r, a = self.radius, self.rate
+        return (self.centre + r * radial, r * a * tangent, -r * a**2 * radial,
+                -r * a**3 * tangent, r * a**4 * radial)
+
+
+class LemniscatePath:
+    """Lemniscate of Gerono ``p = centre + R(rotation) a (sin phi, sin phi cos phi)``,
+    ``phi = rate t``; its speed never vanishes."""
+
+    def __init__(self, centre, size, rate, rotation=0.0, loops=1.0):
+        self.centre = np.asarray(centre, dtype=float)
+        self.size = float(size)
+        self.rate = float(rate)
+        self.rotation = float(rotation)
+        self.duration = 2.0 * np.pi * float(loops) / abs(self.rate)
+
+    def __call__(self, t):
+        phi = self.rate * np.asarray(t, dtype=float)
+        a, w = self.size, self.rate
+        s1, c1, s2, c2 = np.sin(phi), np.cos(phi), np.sin(2 * phi), np.cos(2 * phi)
+        # x = a sin(phi), y = a/2 sin(2 phi): derivatives in phi, times rate^k
+        derivs = [
+            (s1, 0.5 * s2), (c1, c2), (-s1, -2 * s2), (-c1, -4 * c2), (s1, 8 * s2)
+        ]
+        out = []
+        for k, (x, y) in enumerate(derivs):
+            vec = _rot(self.rotation, a * w**k * np.stack([x, y], -1))
+            out.append(vec + self.centre if k == 0 else vec)
+        return tuple(out)
+
+
+class WaypointPath:
+    """Quintic spline (C4) through ``points``, timed by chord length at ``speed``, starting and
+    ending along the first and last segments with zero acceleration."""
+
+    def __init__(self, points, speed):
+        from scipy.interpolate import make_interp_spline
+
+        pts = np.asarray(points, dtype=float)
+        chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        knots = np.concatenate([[0.0], np.cumsum(chords)]) / float(speed)
+        v0 = (pts[1] - pts[0]) / chords[0] * speed
+        v1 = (pts[-1] - pts[-2]) / chords[-1] * speed
+        zero = np.zeros(2)
+        self.spline = make_interp_spline(knots, pts, k=5,
+                                         bc_type=([(1, v0), (2, zero)], [(1, v1), (2, zero)]))
+        self.derivs = [self.spline.derivative(k) for k in range(1, 5)]
+        self.duration = float(knots[-1])
+
+    def __call__(self, t):
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        return (self.spline(t),) + tuple(f(t) for f in self.derivs)
+
+
+# --- Slot offsets and their blending -------------------------------------------------------------
+
+
+def shape_offsets(shape: str, n: int, spacing=(1.5, 2.0), offsets=None) -> np.ndarray:
+    """Offsets ``(n, 2)`` of the slots in the formation frame; slot 0 is the leader at (0, 0).
+
+    ``spacing = (longitudinal, lateral)`` in metres.  Followers alternate left (+y) and right.
+    """
+    sx, sy = spacing
+    k = np.arange(1, n)
+    rank = (k + 1) // 2
+    side = np.where(k % 2 == 1, 1.0, -1.0)
+    if shape == "line_abreast":
+        follow = np.stack([0.0 * k, side * rank * sy], -1)
+    elif shape == "column":
+        follow = np.stack([-k * sx, 0.0 * k], -1)
+    elif shape == "wedge":
+        follow = np.stack([-rank * sx, side * rank * sy], -1)
+    elif shape == "diamond":
+        # A chain of diamonds behind the leader: rows of two (left, right) and of one (centre).
+        row = np.array([1, 1, 2] * n)[: n - 1] + 2 * ((k - 1) // 3)
+        lateral = np.array([1.0, -1.0, 0.0] * n)[: n - 1] * sy
+        follow = np.stack([-row * sx, lateral], -1)
+    elif shape == "custom":
+        out = np.asarray(offsets, dtype=float)
+        if out.shape != (n, 2):
+            raise ValueError(f"offsets: expected {n} pairs [x, y], got shape {out.shape}")
+        return out
+    else:
+        raise ValueError(f"shape: expected one of {SHAPES}, got {shape!r}")
+    return np.concatenate([np.zeros((1, 2)), follow.reshape(-1, 2)])
+
+
+def smoothstep(tau):
+    """Quintic blend ``s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5`` on [0, 1] and its first three
+    derivatives in ``tau``; ``s`` is C2 across both ends."""
+    tau = np.clip(tau, 0.0, 1.0)
+    inside = (tau > 0.0) & (tau < 1.0)
+    s = tau**3 * (10 - 15 * tau + 6 * tau**2)
+    s1 = np.where(inside, 30 * tau**2 * (1 - tau) ** 2, 0.0)
+    s2 = np.where(inside, 60 * tau * (1 - tau) * (1 - 2 * tau), 0.0)
+    s3 = np.where(inside, 60 * (1 - 6 * tau + 6 * tau**2), 0.0)
+    return s, s1, s2, s3
+
+
+def blended_offsets(start, target, elapsed, duration):
+    """Slot offsets moving from ``start`` to ``target`` over ``duration`` seconds after a switch,
+    with their first three time derivatives; ``duration = 0`` jumps at once (the paper)."""
+    if np.all(duration <= 0.0):
+        zero = np.zeros_like(target)
+        return target.copy(), zero, zero, zero
+    safe = np.where(duration > 0.0, duration, 1.0)
+    tau = np.where(duration > 0.0, elapsed / safe, 1.0)
+    s, s1, s2, s3 = smoothstep(tau)
+    gap = target - start
+    sc = (lambda a: a[..., None, None])  # per-environment scalars against (..., N, 2)
+    return (start + sc(s) * gap, sc(s1 / safe) * gap, sc(s2 / safe**2) * gap,
+            sc(s3 / safe**3) * gap)
+
+
+# --- References ----------------------------------------------------------------------------------
+
+
+def heading_rates(p1, p2, p3, p4):
+    """Tangent heading of a curve and its first three time derivatives from ``p', .., p''''``."""
+    speed2 = np.maximum(_dot(p1, p1), MIN_SPEED**2)
+    x, x1, x2 = _cross(p1, p2), _cross(p1, p3), _cross(p2, p3) + _cross(p1, p4)
+    q1, q2 = 2 * _dot(p1, p2), 2 * (_dot(p2, p2) + _dot(p1, p3))
+    w = x / speed2
+    w1 = x1 / speed2 - x * q1 / speed2**2
+    w2 = x2 / speed2 - 2 * x1 * q1 / speed2**2 - x * q2 / speed2**2 + 2 * x * q1**2 / speed2**3
+    return np.arctan2(p1[..., 1], p1[..., 0]), w, w1, w2
+
+
+def slot_curve(path_derivs, heading, offsets):
+    """Derivatives 0..3 of the slot's axle-midpoint curve ``p(t) + R(theta_r) o(t)`` (eq 23).
+
+    ``heading = (theta, w, w', w'')`` of the path; ``offsets = (o, o', o'', o''')``.  With
+    ``R' = w R J`` and ``J^2 = -1``:
+    ``(Ro)' = R(wJo + o')``, ``(Ro)'' = R(-w^2 o + 2wJo' + w'Jo + o'')``,
+    ``(Ro)''' = R(-w^3 Jo - 3w^2 o' - 3ww'o + 3wJo'' + 3w'Jo' + w''Jo + o''')``.
+    """
+    th, w, w1, w2 = (a[..., None, None] for a in heading)
+    o, o1, o2, o3 = offsets
+    Jo, Jo1, Jo2 = _perp(o), _perp(o1), _perp(o2)
+    local = (
+        o,
+        w * Jo + o1,
+        -(w**2) * o + 2 * w * Jo1 + w1 * Jo + o2,
+        -(w**3) * Jo - 3 * w**2 * o1 - 3 * w * w1 * o + 3 * w * Jo2 + 3 * w1 * Jo1 + w2 * Jo + o3,
+    )
+    theta = th[..., 0]
+    return tuple(p[..., None, :] + _rot(theta, l) for p, l in zip(path_derivs, local))
+
+
+def unicycle_reference(c0, c1, c2, c3, d):
+    """The reference a unicycle makes driving along a curve with its point ``d`` ahead.
+
+    From the curve's derivatives ``c0..c3`` (axle midpoint): pose ``(x_r, y_r, theta_r)`` of
+    the reference point, ``(v_r, w_r)`` and ``(dv_r/dt, dw_r/dt)``.  By construction
+    ``d(x_r, y_r)/dt = v_r h + d w_r n = S_xy(theta_r) (v_r, w_r)``.
+    """
+    speed2 = np.maximum(_dot(c1, c1), MIN_SPEED**2)
+    speed = np.sqrt(speed2)
+    theta = np.arctan2(c1[..., 1], c1[..., 0])
+    x = _cross(c1, c2)
+    w = x / speed2
+    v_dot = _dot(c1, c2) / speed
+    w_dot = _cross(c1, c3) / speed2 - 2 * x * _dot(c1, c2) / speed2**2
+    ahead = d * np.stack([np.cos(theta), np.sin(theta)], -1)
+    pose = np.concatenate([c0 + ahead, theta[..., None]], -1)
+    return pose, np.stack([speed, w, v_dot, w_dot], -1)
+
+
+def formation_references(path, t, offsets, d):
+    """References for every robot at times ``t`` (``(B,)``) given slot ``offsets`` (tuple of
+    four ``(B, N, 2)`` arrays, value and three rates).  Returns ``pose (B, N, 3)`` and
+    ``ref (B, N, 4) = (v_r, w_r, dv_r/dt, dw_r/dt)``."""
+    derivs = path(t)
+    heading = heading_rates(*derivs[1:])
+    curve = slot_curve(derivs[:4], heading, offsets)
+    return unicycle_reference(*curve, d)
