@@ -170,7 +170,8 @@ def derivative(state, torque, plant: Plant, friction_on: bool = True):
         fv, fw = friction(v, w, plant)
         force_v = force_v - fv
         force_w = force_w - fw
-    return np.stack([xdot, ydot, w, force_v / plant.mbar_v, force_w / plant.mbar_w], -1)
+    return np.stack(np.broadcast_arrays(xdot, ydot, w, force_v / plant.mbar_v,
+                                        force_w / plant.mbar_w), -1)
 
 
 def wrap_angle(angle):

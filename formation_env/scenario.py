@@ -58,6 +58,7 @@ class Control:
     reform_time: float = 0.0  # s; 0 = the paper's instantaneous exchange of references
     leader_rule: str = "specialist"
     slot_assignment: str = "exchange"
+    switch_margin: float = 0.0  # m the centre must be inside a new zone before it switches
 
     @property
     def gains(self) -> Gains:
@@ -201,7 +202,7 @@ def load_scenario(scenario: str | Path | Scenario = "paper", **overrides) -> Sce
     return parse_scenario(raw, source)
 
 
-def _read(name_or_path) -> tuple[dict, str]:
+def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
     if not isinstance(name_or_path, (str, Path)):
         raise ValueError(f"scenario: expected a built-in name {builtin_scenarios()}, a path or a "
                          f"Scenario, got {type(name_or_path).__name__}")
@@ -236,6 +237,16 @@ def _read(name_or_path) -> tuple[dict, str]:
         raise ValueError(f"{path}: cannot parse: {exc}") from exc
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a table of keys at the top level")
+    if "extends" in data:
+        # A file may build on another: its keys override the base's (tables merge, lists replace).
+        base = data.pop("extends")
+        if not isinstance(base, str) or _depth > 8:
+            raise ValueError(f"{path.name}: extends: expected the name or path of one scenario "
+                             f"(at most 8 levels), got {base!r}")
+        if not Path(base).is_absolute() and (path.parent / base).exists():
+            base = str(path.parent / base)
+        base_raw, _ = _read(base, _depth + 1)
+        data = _merge(base_raw, data)
     return data, path.name
 
 
@@ -410,6 +421,7 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
         reform_time=c.number("reform_time", 0.0, low=0.0, strict_low=False),
         leader_rule=c.string("leader_rule", "specialist", zones.LEADER_RULES),
         slot_assignment=c.string("slot_assignment", "exchange", zones.SLOT_RULES),
+        switch_margin=c.number("switch_margin", 0.0, low=0.0, strict_low=False),
     )
     c.done()
 
@@ -586,6 +598,7 @@ def _check_path_visits_zones(s: Scenario, top: _Fields):
     offsets = s.zone_offsets()
     for i, z in enumerate(s.zones):
         centre = p + formation._rot(heading, offsets[i].mean(0))
-        if not (zones.zone_of(centre, np.array([z.rect])) == 0).any():
+        inside = zones.zone_of(centre, np.array([z.rect]), s.control.switch_margin) == 0
+        if not inside.any():
             top.fail(f"zones[{i}]", f"the path never brings the formation's centre into zone "
                      f"{z.name!r} within {s.episode_time:.4g} s")

@@ -97,6 +97,7 @@ class Simulation:
         self.time = np.zeros(B)
         self.steps = np.zeros(B, dtype=np.int64)
         self.active_zone = np.full(B, zones.NO_ZONE, dtype=np.int64)
+        self.current_zone = np.full(B, zones.NO_ZONE, dtype=np.int64)  # geometric, for infos
         self.leader = np.zeros(B, dtype=np.int64)
         self.slots = np.tile(np.arange(N), (B, 1))
         self.offset_start = np.zeros((B, N, 2))
@@ -157,7 +158,8 @@ class Simulation:
         """The zone holding the actual start centre is the active one, without a switch event:
         its specialist leads from the start."""
         centre = zones.formation_centre(self.state[ids, :, :2])
-        for b, z in zip(ids, zones.zone_of(centre, self.rects)):
+        self.current_zone[ids] = zones.zone_of(centre, self.rects)
+        for b, z in zip(ids, self.current_zone[ids]):
             if z != zones.NO_ZONE and z != self.active_zone[b]:
                 self._switch(b, int(z))
                 self.offset_start[b] = self.offset_target[b]
@@ -261,8 +263,8 @@ class Simulation:
 
     def _update_zones(self):
         centre = zones.formation_centre(self.state[..., :2])
-        now = zones.zone_of(centre, self.rects)
-        self.current_zone = now
+        self.current_zone = zones.zone_of(centre, self.rects)
+        now = zones.zone_of(centre, self.rects, self.scenario.control.switch_margin)
         entered = np.flatnonzero((now != zones.NO_ZONE) & (now != self.active_zone))
         return [self._switch(int(b), int(now[b])) for b in entered]
 

@@ -20,15 +20,18 @@ def formation_centre(points):
     return points.mean(axis=-2)
 
 
-def zone_of(points, rects):
+def zone_of(points, rects, margin=0.0):
     """Index of the zone containing each point ``(..., 2)``, or ``NO_ZONE``.
 
     ``rects (Z, 4)`` rows are ``(x, y, width, height)``; zones do not overlap (the scenario
-    checks), so the first match is the only one.
+    checks), so the first match is the only one.  ``margin > 0`` shrinks every zone by that much
+    on each side: the hysteresis that keeps a re-formation, which moves the centre, from
+    switching straight back (the paper has none; its default is 0).
     """
     px, py = points[..., None, 0], points[..., None, 1]
     x, y, w, h = rects.T
-    inside = (px >= x) & (px < x + w) & (py >= y) & (py < y + h)
+    inside = ((px >= x + margin) & (px < x + w - margin)
+              & (py >= y + margin) & (py < y + h - margin))
     return np.where(inside.any(-1), inside.argmax(-1), NO_ZONE)
 
 
