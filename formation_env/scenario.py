@@ -193,7 +193,7 @@ def load_scenario(scenario: str | Path | Scenario = "paper", **overrides) -> Sce
     if isinstance(scenario, Scenario):
         if not overrides:
             return scenario
-        raw, source = _scenario_to_raw(scenario), scenario.source
+        raw, source = _scenario_to_raw(scenario), scenario.source.split(" (with overrides")[0]
     else:
         raw, source = _read(scenario)
     if overrides:
@@ -260,8 +260,17 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+def _lists(value):
+    """Tuples back to lists, as a TOML file would give them."""
+    if isinstance(value, dict):
+        return {k: _lists(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_lists(v) for v in value]
+    return value
+
+
 def _scenario_to_raw(s: Scenario) -> dict:
-    raw = s.to_dict()
+    raw = _lists(s.to_dict())
     raw.pop("source")
     names = [r["name"] for r in raw["robots"]]
     for z in raw["zones"]:
