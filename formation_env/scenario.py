@@ -21,7 +21,7 @@ import numpy as np
 
 from formation_env import formation, zones
 from formation_env.control import Gains
-from formation_env.robot import make_plant
+from formation_env.robot import COULOMB_SMOOTHING, make_plant
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 VARIANTS = ("corrected", "paper")
@@ -306,6 +306,8 @@ class _Fields:
             if default is _REQUIRED:
                 self.fail(key, "missing (required)")
             return default
+        if self.data[key] is None:  # YAML's null: an explicit "nothing" is not a default
+            self.fail(key, "must not be null; leave the key out to use the default")
         return self.data[key]
 
     def number(self, key, default=None, *, low=None, high=None,
@@ -433,6 +435,9 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
         switch_margin=c.number("switch_margin", 0.0, low=0.0, strict_low=False),
     )
     c.done()
+    if 0.0 < control.reform_time < dt:
+        c.fail("reform_time", f"must be 0 (jump at once) or at least dt = {dt}, got "
+               f"{control.reform_time}")
 
     ds = top.table("disturbance")
     disturbance = Disturbance(
@@ -444,6 +449,7 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
         torque_frequency=ds.interval("torque_frequency", (0.1, 0.5)),
     )
     ds.done()
+    _check_friction_stiffness(model, disturbance, dt / substeps, ds)
 
     rw = top.table("reward")
     reward = Reward(**{f.name: rw.number(f.name, f.default, low=0.0, strict_low=False)
@@ -536,6 +542,19 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
         top.fail("dt", f"{dt} s gives more than 10^7 steps over {scenario.episode_time} s")
     _check_path_visits_zones(scenario, top)
     return scenario
+
+
+def _check_friction_stiffness(model: Model, dist: Disturbance, h: float, f: _Fields):
+    """Explicit RK4 is stable for real eigenvalues down to about -2.78 / h; the steepest one of
+    the wheel friction is ``-2 (c + mu / eps) / mass`` (or ``R^2 / I_c`` for turning)."""
+    lightest = 1.0 + dist.payload[0]
+    slope = 2.0 * (dist.viscous[1] + dist.coulomb[1] / COULOMB_SMOOTHING)
+    plant = model.plant()
+    rate = slope * max(1.0 / float(plant.mbar_v), model.half_axle**2 / abs(float(plant.mbar_w)))
+    if h * rate / lightest > 2.5:
+        f.fail("coulomb" if dist.coulomb[1] else "viscous",
+               f"friction this steep needs a step dt / substeps <= {2.5 * lightest / rate:.3g} s "
+               f"(now {h:.3g} s): raise substeps")
 
 
 def _offsets(f: _Fields, value, n):
