@@ -1,8 +1,21 @@
 """formation-env: leader-follower formations of specialised nonholonomic robots that switch
-leader as they cross task zones (Gymnasium / PettingZoo)."""
+leader as they cross task zones (Gymnasium / PettingZoo).
 
+Importing the package registers every built-in scenario in PettingZoo's registry as
+``formation_env/<scenario>-v0``, e.g. ``pettingzoo.make("parallel", "formation_env/paper-v0")``.
+Note that ``formation_env.env`` is the AEC factory; the module of that name is
+``formation_env.env`` in ``sys.modules`` (``from formation_env.env import ...`` works).
+"""
+
+from formation_env import wrappers  # noqa: E402
+from formation_env.env import env, parallel_env, register_builtin_scenarios
+from formation_env.policies import ReferencePolicy
 from formation_env.scenario import Scenario, builtin_scenarios, load_scenario
 from formation_env.sim import Simulation
 
-__all__ = ["Scenario", "Simulation", "builtin_scenarios", "load_scenario"]
+register_builtin_scenarios()
+wrappers.register_gym_envs()
+
+__all__ = ["ReferencePolicy", "Scenario", "Simulation", "builtin_scenarios", "env",
+           "load_scenario", "parallel_env", "wrappers"]
 __version__ = "0.1.0"

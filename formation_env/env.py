@@ -1,0 +1,532 @@
+"""Formation: specialised robots that hand over the lead as their formation crosses task zones.
+
+A PettingZoo ``ParallelEnv`` (and its AEC version) over :class:`formation_env.sim.Simulation`
+with one environment (``B = 1``).  This module only translates between dicts of agents and the
+simulation's arrays; all the physics and every number lives in ``sim.py``, so this env and the
+batched vector env give identical figures for the same seed.
+
+.. code-block:: python
+
+    import formation_env
+
+    env = formation_env.parallel_env("paper")
+    obs, infos = env.reset(seed=0)
+    policy = formation_env.ReferencePolicy(env)       # the paper's controller
+    while env.agents:
+        obs, rewards, terminations, truncations, infos = env.step(policy(obs))
+
+Description
+-----------
+``N`` differential-drive robots (a torque-level Euler-Lagrange model, corrected as in
+``docs/model-notes.md``) drive in leader-follower formation along a leader path.  The plane is
+cut into rectangular zones, each needing a task; when the formation's centre enters a zone, the
+robot with that zone's skill becomes the leader and the group re-forms around it.  Each agent is
+one robot and chooses its two wheel torques every ``dt`` seconds.  The paper's controller
+(backstepping into feedback linearisation plus repulsive potentials) is available as
+:class:`formation_env.ReferencePolicy`, acting from these observations alone.
+
+Agents
+------
+``"robot_0" .. "robot_{N-1}"`` in scenario order (the scenario's robot names, e.g. ``red``,
+are display names used by the renderer).  All agents start together and end together.
+
+Action space
+------------
+``Box(-1, 1, (2,), float32)`` per agent: normalised wheel torques, held for ``dt``.
+
+==  =========  ===================================================================
+0   a_right    right wheel torque / ``torque_limit``
+1   a_left     left wheel torque / ``torque_limit``
+==  =========  ===================================================================
+
+Wheel torque = ``clip(a, -1, 1) * env.unwrapped.torque_limit`` [N m].  Out-of-range actions
+are clipped (the clipped action is what the effort penalty sees).  A NaN or infinite entry, a
+shape other than ``(2,)``, a non-numeric dtype, or a missing or unknown agent key raises
+``ValueError`` naming the agent.  Unlike MPE2, the AEC factory adds no
+``ClipOutOfBoundsWrapper``: the env clips by itself and its errors name the agent.
+
+Observation space
+-----------------
+``Box(-bound, bound, (12 + T + 4 (N - 1),), float32)`` per agent, with ``T`` the number of
+distinct zone tasks; values are clipped into the bounds.  Everything is in the robot's own body
+frame (x ahead, y to the left), so the paper's controller can act from it alone.
+
+=========================  ==========================================================  =======
+index                      observation                                                 bound
+=========================  ==========================================================  =======
+0  ``v``                   forward speed of the axle midpoint [m/s]                    10
+1  ``omega``               turn rate [rad/s]                                           20
+2  ``e1``                  tracking error to the own reference, along x [m] (eq 22)    100
+3  ``e2``                  tracking error, along y [m]                                 100
+4  ``sin_e3``              sine of the heading error ``theta_r - theta``               1
+5  ``cos_e3``              cosine of the heading error                                 1
+6  ``v_r``                 reference forward speed [m/s]                               10
+7  ``omega_r``             reference turn rate [rad/s]                                 20
+8  ``dv_r``                rate of ``v_r`` [m/s^2] (controller feed-forward)           100
+9  ``domega_r``            rate of ``omega_r`` [rad/s^2] (controller feed-forward)     1000
+10 ``is_leader``           1 if this robot leads now                                   1
+11 ``has_skill``           1 if this robot has the active zone's task                  1
+12 .. 11+T                 one-hot of the active zone's task (tasks sorted by name;    1
+                           all zero before the formation enters any zone)
+12+T+4k, 12+T+4k+1        ``dx``, ``dy``: ``R_i^T (P_j - P_i)`` for the k-th other    1000
+                           robot ``j`` (in index order, skipping ``i``) [m]
+12+T+4k+2, 12+T+4k+3      ``dvx``, ``dvy``: ``R_i^T (dP_j/dt - dP_i/dt)`` [m/s]       100
+=========================  ==========================================================  =======
+
+``P`` is the robot's reference point, ``d`` ahead of the axle; ``R_i`` its rotation.  The
+layout is ``sim.OWN``, the task one-hot, then ``sim.NEIGHBOUR`` per other robot.
+
+State space (``env.state()``, for centralised critics)
+------------------------------------------------------
+``Box(float32)`` of size ``12 N + N + Z + 1``: per robot ``[x, y, theta, v, omega, x_r, y_r,
+theta_r, v_r, omega_r, dv_r, domega_r]`` (world frame, robot then reference; positions bounded
+by 1000 m, angles by pi, rates as above), then the leader one-hot (``N``), the active zone
+one-hot (``Z``, all zero before the first zone) and the elapsed fraction of the path time
+(``[0, 1]``).  Clipped into the bounds.
+
+Rewards
+-------
+Per agent ``i``, each step (weights from the scenario's ``[reward]`` table, ``sim.rewards``):
+
+``r_i = - w_tracking |P_i - P_ref,i|^2 - w_formation e_shape^2 - w_separation sum_j
+max(L - R_ij, 0)^2 - w_collision [body of i overlaps another] - w_effort |a_i|^2
++ w_task [the active zone's task is led by a robot that has the skill]``
+
+with ``e_shape`` the RMS over followers of their position error relative to the leader's,
+``R_ij`` the distance between reference points and ``L`` the repulsion range.
+
+Episode end
+-----------
+* Termination (all agents): the path ends (``time >= episode_time``), or two robot bodies
+  overlap when the scenario has ``terminate_on_collision = true`` (the default).
+* Truncation (all agents): ``max_cycles`` steps were taken without a termination.  At most one
+  of the two flags is set: a termination on the last allowed step is reported as a termination.
+* After the end ``env.agents`` is empty; calling ``step`` again raises ``ValueError`` (so does
+  ``step`` before the first ``reset``).  Call ``reset()``.
+
+Arguments
+---------
+``parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides)`` and
+``env(...)`` (AEC) take:
+
+* ``scenario``: a built-in name (``formation_env.builtin_scenarios()``), a path to a TOML/YAML
+  file, or a :class:`formation_env.Scenario`.
+* ``render_mode``: ``None``, ``"human"`` (a pygame window, drawn every step) or
+  ``"rgb_array"`` (``render()`` returns ``H x W x 3`` uint8).  pygame-ce is imported only when
+  a frame is first drawn.
+* ``max_cycles``: steps before truncation; ``None`` means ``scenario.max_steps``, the length of
+  the path, so by default episodes end by termination.
+* ``**overrides``: scenario keys to replace, e.g. ``dt=0.02`` or
+  ``control={"reform_time": 2.0}`` (see :func:`formation_env.load_scenario`).
+
+``reset(seed=None, options=None)``: ``seed`` is a non-negative int (same seed, same episode,
+including the disturbances drawn for it).  ``options`` may hold ``"poses"``, ``N x 3`` start
+poses ``[x, y, theta]`` of the reference points, at rest; and ``"scenario"``, a dict of scenario
+overrides for this episode (later resets without it return to the constructor's scenario); it
+must keep the number of robots and the task set, which fix the spaces.  A bad value raises
+``ValueError`` naming the option; unknown option keys are ignored with a warning (PettingZoo's
+``parallel_api_test`` passes one).
+
+Infos
+-----
+Each agent's info (a fresh dict every call) holds:
+
+=====================  ================================================================
+``pose``               ``(x, y, theta)`` of the robot's reference point ``P``
+``velocity``           ``(v, omega)``
+``zone``               name of the zone the formation centre is in, or ``None``
+``active_zone``        name of the zone whose formation holds (the last one entered)
+``leader``             agent name of the current leader
+``min_separation``     smallest distance between reference points [m]
+``collision``          any two robot bodies overlap (bool)
+``tracking_error``     this robot's ``|P - P_ref|`` [m]
+``formation_error``    RMS follower shape error [m] (shared)
+``task_led``           the active zone's task is led by a capable robot (bool)
+``switch_events``      leader switches during this step: dicts with ``time``, ``step``,
+                       ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader`` (agent names)
+=====================  ================================================================
+
+Registration
+------------
+``import formation_env`` registers every built-in scenario in PettingZoo's registry as
+``formation_env/<scenario>-v0`` (parallel and AEC), e.g.
+``pettingzoo.make("parallel", "formation_env/paper-v0")``.
+
+Version history
+---------------
+* v0: initial release (name ``formation_v0``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+from collections.abc import Mapping
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import EzPickle
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from formation_env import sim as simulation
+from formation_env.scenario import Scenario, load_scenario
+from formation_env.zones import NO_ZONE
+
+ENV_NAME = "formation_v0"
+VERSION = 0
+RENDER_MODES = ("human", "rgb_array")
+MAX_RENDER_FPS = 60
+POSITION_BOUND = 1000.0  # m, world positions in the state vector
+RESET_OPTIONS = ("poses", "scenario")
+
+
+def agent_names(num_robots: int) -> list[str]:
+    return [f"robot_{i}" for i in range(num_robots)]
+
+
+class FormationParallelEnv(ParallelEnv, EzPickle):
+    """The formation env as a PettingZoo ``ParallelEnv``: a ``B = 1`` view of ``Simulation``.
+
+    See the module docstring for spaces, rewards, episode end, arguments and infos.
+    """
+
+    metadata = {
+        "name": ENV_NAME,
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 20,  # real time for the default dt = 0.05 s; set per instance from dt
+        "is_parallelizable": True,
+    }
+
+    def __init__(self, scenario="paper", render_mode=None, max_cycles=None, **overrides):
+        EzPickle.__init__(self, scenario, render_mode, max_cycles, **overrides)
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode: expected None or one of {list(RENDER_MODES)}, "
+                             f"got {render_mode!r}")
+        if max_cycles is not None and (isinstance(max_cycles, bool)
+                                       or not isinstance(max_cycles, (int, np.integer))
+                                       or max_cycles < 1):
+            raise ValueError(f"max_cycles: expected None or a positive integer, "
+                             f"got {max_cycles!r}")
+        self.render_mode = render_mode
+        self._max_cycles_arg = None if max_cycles is None else int(max_cycles)
+        self._base_scenario = load_scenario(scenario, **overrides)
+        self._renderer = None
+        self._last_override = None  # (overrides, scenario) of the last reset that gave some
+        self._build(self._base_scenario)
+        self.possible_agents = agent_names(self.num_robots)
+        self.agents = []
+        self._started = False
+        self._ended = False
+
+        bound = simulation.observation_bounds(self.num_robots, len(self.scenario.tasks))
+        self._obs_high = bound.astype(np.float32)
+        self._obs_low = -self._obs_high
+        self.observation_spaces = {
+            a: spaces.Box(self._obs_low, self._obs_high, dtype=np.float32)
+            for a in self.possible_agents}
+        self.action_spaces = {a: spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+                              for a in self.possible_agents}
+        self._state_low, self._state_high = self._state_bounds()
+        self.state_space = spaces.Box(self._state_low, self._state_high, dtype=np.float32)
+
+    # --- construction ----------------------------------------------------------------------------
+
+    def _build(self, scenario: Scenario):
+        """(Re)create the simulation for ``scenario`` and everything derived from it."""
+        old = getattr(self, "sim", None)
+        self.scenario = scenario
+        self.sim = simulation.Simulation(scenario, 1)
+        if old is not None:  # keep the episode generator running across a scenario change
+            self.sim.np_random = old.np_random
+        self.num_robots = scenario.num_robots
+        self.dt = scenario.dt
+        self.torque_limit = scenario.model.torque_limit
+        self.max_cycles = (scenario.max_steps if self._max_cycles_arg is None
+                           else self._max_cycles_arg)
+        self.metadata = {**type(self).metadata,
+                         "render_fps": int(min(max(round(1.0 / self.dt), 1), MAX_RENDER_FPS))}
+        self._zone_names = [z.name for z in scenario.zones] + [None]  # index -1 -> None
+        self._terminate_on_collision = scenario.terminate_on_collision
+        if self.render_mode is not None:
+            if self._renderer is not None:
+                self._renderer.close()
+            from formation_env.render import Renderer
+
+            self._renderer = Renderer(scenario, self.render_mode, self.metadata["render_fps"])
+
+    def _state_bounds(self):
+        n, z = self.num_robots, len(self.scenario.zones)
+        own = np.array(simulation.OWN_BOUNDS)
+        robot_row = [POSITION_BOUND, POSITION_BOUND, np.pi, own[0], own[1]]
+        ref_row = [POSITION_BOUND, POSITION_BOUND, np.pi, *own[6:10]]
+        per_robot = np.tile(np.array(robot_row + ref_row), n)
+        flags = np.ones(n + z + 1)  # one-hots and the time fraction, in [0, 1]
+        low = np.concatenate([-per_robot, 0.0 * flags]).astype(np.float32)
+        return low, np.concatenate([per_robot, flags]).astype(np.float32)
+
+    # --- spaces ----------------------------------------------------------------------------------
+
+    def observation_space(self, agent):
+        try:
+            return self.observation_spaces[agent]
+        except KeyError:
+            raise ValueError(f"agent: unknown agent {agent!r}; agents are "
+                             f"{self.possible_agents}") from None
+
+    def action_space(self, agent):
+        try:
+            return self.action_spaces[agent]
+        except KeyError:
+            raise ValueError(f"agent: unknown agent {agent!r}; agents are "
+                             f"{self.possible_agents}") from None
+
+    # --- reset -----------------------------------------------------------------------------------
+
+    def reset(self, seed=None, options=None):
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
+                                 or seed < 0):
+            raise ValueError(f"seed: expected None or a non-negative integer, got {seed!r}")
+        poses, scenario = self._parse_options(options)
+        if scenario is not self.scenario:
+            self._build(scenario)
+        self.sim.reset(seeds=[None if seed is None else int(seed)], poses=poses)
+        self.agents = self.possible_agents[:]
+        self._started, self._ended = True, False
+        if self._renderer is not None:
+            self._renderer.reset()
+            self._renderer.record(self.sim)
+        m = self.sim.measurements()
+        obs = self._observations()
+        infos = self._infos(m, [])
+        if self.render_mode == "human":
+            self.render()
+        return obs, infos
+
+    def _parse_options(self, options):
+        """Validate ``reset`` options; returns ``(poses or None, scenario for this episode)``."""
+        if options is None:
+            return None, self._base_scenario
+        if not isinstance(options, Mapping):
+            raise ValueError(f"options: expected a dict with keys {list(RESET_OPTIONS)}, "
+                             f"got {type(options).__name__}")
+        unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
+        if unknown:
+            warnings.warn(f"reset options {unknown} are not used (known: {list(RESET_OPTIONS)})",
+                          stacklevel=3)
+        scenario = self._base_scenario
+        if options.get("scenario") is not None:
+            scenario = self._override_scenario(options["scenario"])
+        poses = options.get("poses")
+        if poses is not None:
+            poses = self._check_poses(poses, scenario.num_robots)
+        return poses, scenario
+
+    def _override_scenario(self, overrides):
+        if not isinstance(overrides, Mapping):
+            raise ValueError(f"options['scenario']: expected a dict of scenario overrides, "
+                             f"got {type(overrides).__name__}")
+        if not overrides:
+            return self._base_scenario
+        if self._last_override is not None and self._last_override[0] == overrides:
+            return self._last_override[1]  # same overrides as last time: no re-parse
+        try:
+            scenario = load_scenario(self._base_scenario, **overrides)
+        except ValueError as exc:
+            raise ValueError(f"options['scenario']: {exc}") from exc
+        base = self._base_scenario
+        if scenario.num_robots != base.num_robots or scenario.tasks != base.tasks:
+            raise ValueError(
+                f"options['scenario']: must keep the {base.num_robots} robots and the tasks "
+                f"{list(base.tasks)} (they fix the observation spaces); got "
+                f"{scenario.num_robots} robots and tasks {list(scenario.tasks)}")
+        if len(scenario.zones) != len(base.zones):
+            raise ValueError(f"options['scenario']: must keep the {len(base.zones)} zones (they "
+                             f"fix the state space); got {len(scenario.zones)}")
+        self._last_override = (copy.deepcopy(dict(overrides)), scenario)
+        return scenario
+
+    @staticmethod
+    def _check_poses(poses, n):
+        try:
+            arr = np.array(poses, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"options['poses']: expected {n} rows [x, y, theta] of numbers, "
+                             f"got {poses!r}") from None
+        if arr.shape != (n, 3):
+            raise ValueError(f"options['poses']: expected shape ({n}, 3), one [x, y, theta] "
+                             f"per robot, got shape {arr.shape}")
+        bad = np.flatnonzero(~np.isfinite(arr).all(-1))
+        if bad.size:
+            raise ValueError(f"options['poses'][{bad[0]}] (robot_{bad[0]}): expected finite "
+                             f"numbers, got {arr[bad[0]].tolist()}")
+        if (np.abs(arr[:, :2]) > POSITION_BOUND).any():
+            raise ValueError(f"options['poses']: positions must be within +-{POSITION_BOUND} m")
+        return arr[None]
+
+    # --- step ------------------------------------------------------------------------------------
+
+    def step(self, actions):
+        if not self._started:
+            raise ValueError("step: call reset() before the first step()")
+        if self._ended:
+            raise ValueError("step: the episode has ended (all agents terminated or truncated); "
+                             "call reset()")
+        action = self._check_actions(actions)
+        sim = self.sim
+        events = sim.step(action[None] * self.torque_limit)
+        m = sim.measurements()
+        rewards = dict(zip(self.possible_agents, sim.rewards(m, action[None])[0].tolist(),
+                           strict=True))
+        terminated = bool(m["path_complete"][0]
+                          or (self._terminate_on_collision and m["collision"][0]))
+        truncated = not terminated and int(sim.steps[0]) >= self.max_cycles
+        obs = self._observations()
+        infos = self._infos(m, events)
+        terminations = dict.fromkeys(self.possible_agents, terminated)
+        truncations = dict.fromkeys(self.possible_agents, truncated)
+        if terminated or truncated:
+            self._ended = True
+            self.agents = []
+        if self._renderer is not None:
+            self._renderer.record(sim)
+            if self.render_mode == "human":
+                self.render()
+        return obs, rewards, terminations, truncations, infos
+
+    def _check_actions(self, actions):
+        """Actions dict -> ``(N, 2)`` float64 array clipped to [-1, 1]; ValueError otherwise."""
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions: expected a dict {{agent: array of 2}}, "
+                             f"got {type(actions).__name__}")
+        names = self.possible_agents
+        try:
+            rows = [actions[a] for a in names]
+        except KeyError:
+            rows = None
+        if rows is None or len(actions) != len(names):
+            missing = [a for a in names if a not in actions]
+            unknown = [a for a in actions if a not in self.action_spaces]
+            if missing:
+                raise ValueError(f"actions: missing agent {missing[0]!r} (every agent in "
+                                 f"{names} needs an action)")
+            raise ValueError(f"actions: unknown agent {unknown[0]!r}; agents are {names}")
+        try:
+            arr = np.asarray(rows)
+        except (TypeError, ValueError):  # ragged shapes
+            arr = None
+        if arr is None or arr.dtype.kind not in "iuf" or arr.shape != (len(names), 2):
+            self._explain_bad_action(actions)
+        arr = arr.astype(np.float64)
+        if not math.isfinite(arr.sum()):  # one reduction catches any NaN or inf
+            self._explain_bad_action(actions)
+        np.minimum(arr, 1.0, out=arr)  # clip; ufuncs are cheaper than np.clip here
+        return np.maximum(arr, -1.0, out=arr)
+
+    def _explain_bad_action(self, actions):
+        """Find the first bad action and raise a ValueError naming its agent."""
+        for a in self.possible_agents:
+            value = actions[a]
+            try:
+                arr = np.asarray(value)
+            except (TypeError, ValueError):
+                arr = np.asarray(value, dtype=object)
+            if arr.dtype.kind not in "iuf":
+                raise ValueError(f"actions[{a!r}]: expected 2 numbers (right, left), got dtype "
+                                 f"{arr.dtype} ({value!r})")
+            if arr.shape != (2,):
+                raise ValueError(f"actions[{a!r}]: expected shape (2,) (right, left), got "
+                                 f"shape {arr.shape}")
+            if not np.isfinite(arr).all():
+                raise ValueError(f"actions[{a!r}]: expected finite numbers, got {arr.tolist()}")
+        raise AssertionError("no bad action found")  # pragma: no cover
+
+    # --- observations and infos ------------------------------------------------------------------
+
+    def _observations(self):
+        obs = self.sim.observe()[0].astype(np.float32)
+        np.minimum(obs, self._obs_high, out=obs)  # clip into the bounds
+        np.maximum(obs, self._obs_low, out=obs)
+        return dict(zip(self.possible_agents, obs, strict=True))
+
+    def _infos(self, m, events):
+        sim = self.sim
+        names = self.possible_agents
+        state = sim.state[0].tolist()
+        tracking = m["tracking_error"][0].tolist()
+        shared = dict(
+            zone=self._zone_names[int(sim.current_zone[0])],
+            active_zone=self._zone_names[int(sim.active_zone[0])],
+            leader=names[int(sim.leader[0])],
+            min_separation=float(m["min_separation"][0]),
+            collision=bool(m["collision"][0]),
+            formation_error=float(m["formation_error"][0]),
+            task_led=bool(m["task_led"][0]),
+        )
+        switches = [dict(time=e["time"], step=e["step"], from_zone=e["from_zone"],
+                         to_zone=e["to_zone"], old_leader=names[e["old_leader"]],
+                         new_leader=names[e["new_leader"]]) for e in events]
+        return {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
+                        tracking_error=err, switch_events=[dict(e) for e in switches])
+                for a, row, err in zip(names, state, tracking, strict=True)}
+
+    def state(self):
+        """Global state for centralised critics (layout in the module docstring)."""
+        sim = self.sim
+        n = self.num_robots
+        pose_r, ref = sim.references()
+        per_robot = np.concatenate([sim.state[0], pose_r[0], ref[0]], -1).reshape(-1)
+        leader = np.zeros(n)
+        leader[int(sim.leader[0])] = 1.0
+        zone = np.zeros(len(self.scenario.zones))
+        if sim.active_zone[0] != NO_ZONE:
+            zone[int(sim.active_zone[0])] = 1.0
+        progress = [sim.time[0] / self.scenario.episode_time]
+        out = np.concatenate([per_robot, leader, zone, progress]).astype(np.float32)
+        return np.clip(out, self._state_low, self._state_high, out=out)
+
+    # --- rendering -------------------------------------------------------------------------------
+
+    def render(self):
+        if self.render_mode is None:
+            warnings.warn("render() called with render_mode=None; pass render_mode='human' or "
+                          "'rgb_array' to parallel_env()", stacklevel=2)
+            return None
+        return self._renderer.draw(self.sim)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+
+
+def parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides):
+    """The formation env as a PettingZoo ``ParallelEnv`` (see the module docstring)."""
+    return FormationParallelEnv(scenario, render_mode=render_mode, max_cycles=max_cycles,
+                                **overrides)
+
+
+def env(scenario="paper", render_mode=None, max_cycles=None, **overrides):
+    """The AEC version: ``parallel_to_aec`` of :func:`parallel_env`, which adds PettingZoo's
+    ``OrderEnforcingWrapper``."""
+    return parallel_to_aec(parallel_env(scenario, render_mode=render_mode,
+                                        max_cycles=max_cycles, **overrides))
+
+
+raw_env = FormationParallelEnv
+
+
+def register_builtin_scenarios():
+    """Register ``formation_env/<scenario>-v<VERSION>`` for every built-in scenario, in both of
+    PettingZoo's registries (entry points are strings, so nothing is imported until ``make``)."""
+    from pettingzoo import aec_registry, parallel_registry, register
+
+    from formation_env.scenario import builtin_scenarios
+
+    for name in builtin_scenarios():
+        env_id = f"formation_env/{name}-v{VERSION}"
+        for kind, entry, registry in (("parallel", "parallel_env", parallel_registry),
+                                      ("aec", "env", aec_registry)):
+            if env_id not in registry:
+                register(kind, env_id, entry_point=f"formation_env.env:{entry}",
+                         kwargs={"scenario": name})
