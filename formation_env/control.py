@@ -22,7 +22,8 @@ COINCIDENT = 1e-9  # m: closer than this, two reference points count as one (no 
 
 
 class Gains(NamedTuple):
-    """``k = (k1, k2, k3)`` of (22), ``K = diag(K1, K2)`` of (21), ``K_a`` [1/s] and ``L`` [m] of (30)."""
+    """Gains: ``k = (k1, k2, k3)`` of (22), ``K = diag(K1, K2)`` of (21), and ``K_a`` [1/s]
+    and ``L`` [m] of the potential (30)."""
 
     k: tuple[float, float, float] = (1.0, 5.0, 2.0)
     K: tuple[float, float] = (4.0, 4.0)
@@ -31,8 +32,9 @@ class Gains(NamedTuple):
 
 
 def tracking_error(q, q_ref):
-    """``e = R(theta)^T (q_r - q)`` (eq 22): ``(e1, e2, e3)``, each ``(...,)``; ``e3`` is not wrapped
-    (only its sine and cosine are used, erratum 16)."""
+    """``e = R(theta)^T (q_r - q)`` (eq 22): ``(e1, e2, e3)``, each ``(...,)``.
+
+    ``e3`` is not wrapped: only its sine and cosine are used (erratum 16)."""
     c, s = np.cos(q[..., 2]), np.sin(q[..., 2])
     dx, dy = q_ref[..., 0] - q[..., 0], q_ref[..., 1] - q[..., 1]
     return c * dx + s * dy, -s * dx + c * dy, q_ref[..., 2] - q[..., 2]
