@@ -15,6 +15,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+
 import numpy as np
 
 from formation_env import formation, zones
