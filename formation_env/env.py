@@ -297,8 +297,9 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         if self._renderer is not None:
             self._renderer.reset()
             self._renderer.record(self.sim)
-        m = self.sim.measurements()
-        obs = self._observations()
+        snap = self.sim.snapshot()
+        m = self.sim.measurements(snap)
+        obs = self._observations(snap)
         infos = self._infos(m, [])
         if self.render_mode == "human":
             self.render()
@@ -376,13 +377,12 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         action = self._check_actions(actions)
         sim = self.sim
         events = sim.step(action[None] * self.torque_limit)
-        m = sim.measurements()
+        snap = sim.snapshot()  # shared by the measurements and the observations
+        m = sim.measurements(snap)
         rewards = dict(zip(self.possible_agents, sim.rewards(m, action[None])[0].tolist(),
                            strict=True))
-        terminated = bool(m["path_complete"][0]
-                          or (self._terminate_on_collision and m["collision"][0]))
-        truncated = not terminated and int(sim.steps[0]) >= self.max_cycles
-        obs = self._observations()
+        terminated, truncated = (bool(x[0]) for x in sim.episode_end(m, self.max_cycles))
+        obs = self._observations(snap)
         infos = self._infos(m, events)
         terminations = dict.fromkeys(self.possible_agents, terminated)
         truncations = dict.fromkeys(self.possible_agents, truncated)
@@ -444,10 +444,8 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
 
     # --- observations and infos ------------------------------------------------------------------
 
-    def _observations(self):
-        obs = self.sim.observe()[0].astype(np.float32)
-        np.minimum(obs, self._obs_high, out=obs)  # clip into the bounds
-        np.maximum(obs, self._obs_low, out=obs)
+    def _observations(self, snap=None):
+        obs = self.sim.observations(snap)[0]  # float32, clipped into the bounds (sim.py)
         return dict(zip(self.possible_agents, obs, strict=True))
 
     def _infos(self, m, events):

@@ -14,6 +14,8 @@ Paths are callables of time returning ``(p, p', p'', p''', p'''')``, each ``(...
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 SHAPES = ("line_abreast", "column", "wedge", "diamond", "custom")
@@ -28,22 +30,52 @@ def _dot(a, b):
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
 
 
-def _rot(theta, vec):
-    """``R(theta) vec`` for planar vectors, ``theta`` broadcast against ``vec[..., 0]``."""
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]], -1)
+_J = np.array([-1.0, 1.0])
 
 
 def _perp(vec):
-    """``J vec``: rotate by +90 degrees."""
-    return np.stack([-vec[..., 1], vec[..., 0]], -1)
+    """``J vec = (-y, x)``: rotate by +90 degrees."""
+    return vec[..., ::-1] * _J
+
+
+def _rotate(c, s, vec):
+    """``R(theta) vec = (c x - s y, c y + s x)`` from ``c, s`` broadcast against ``vec[..., 0]``
+    (per coordinate: faster than ``(..., 2)`` arithmetic for large batches)."""
+    x, y = vec[..., 0], vec[..., 1]
+    rx = c * x - s * y
+    out = np.empty(rx.shape + (2,))
+    out[..., 0] = rx
+    out[..., 1] = c * y + s * x
+    return out
+
+
+def _rot(theta, vec):
+    """``R(theta) vec`` for planar vectors, ``theta`` broadcast against ``vec[..., 0]``."""
+    theta = np.asarray(theta)
+    return _rotate(np.cos(theta), np.sin(theta), vec)
+
+
+def unit_tangent(vel):
+    """``(cos, sin)`` of the heading of velocities ``(..., 2)``, i.e. ``vel / |vel|`` without
+    trigonometry; ``(1, 0)`` where ``vel = 0``, as ``arctan2(0, 0) = 0``."""
+    norm = np.sqrt(_dot(vel, vel))
+    moving = norm > 0.0
+    safe = np.where(moving, norm, 1.0)
+    return np.where(moving, vel[..., 0] / safe, 1.0), vel[..., 1] / safe
 
 
 # --- Paths ---------------------------------------------------------------------------------------
 
 
 class LinePath:
-    """Straight line from ``start`` at ``heading`` and constant ``speed``."""
+    """Straight line from ``start`` at ``heading`` and constant ``speed``.
+
+    ``straight = True`` tells :func:`path_frame` and :func:`slot_curve` that the path moves at
+    constant velocity (``p'' = p''' = 0``, no turning), so those terms need not be computed (a
+    path without the attribute is treated as curved).
+    """
+
+    straight = True
 
     def __init__(self, start, heading, speed, length):
         self.start = np.asarray(start, dtype=float)
@@ -174,15 +206,18 @@ def smoothstep(tau):
 
 def blended_offsets(start, target, elapsed, duration):
     """Slot offsets moving from ``start`` to ``target`` over ``duration`` seconds after a switch,
-    with their first three time derivatives; ``duration = 0`` jumps at once (the paper)."""
-    if np.all(duration <= 0.0):
-        zero = np.zeros_like(target)
-        return target.copy(), zero, zero, zero
+    with their first three time derivatives; ``duration = 0`` jumps at once (the paper), and the
+    rates are then ``None``: exactly zero, so :func:`slot_curve` can skip them."""
+    if (duration <= 0.0) if isinstance(duration, float) else np.all(duration <= 0.0):
+        return target.copy(), None, None, None
     safe = np.where(duration > 0.0, duration, 1.0)
     tau = np.where(duration > 0.0, elapsed / safe, 1.0)
     s, s1, s2, s3 = smoothstep(tau)
     gap = target - start
-    sc = (lambda a: a[..., None, None])  # per-environment scalars against (..., N, 2)
+
+    def sc(a):  # per-environment scalars against (..., N, 2)
+        return a[..., None, None]
+
     return (start + sc(s) * gap, sc(s1 / safe) * gap, sc(s2 / safe**2) * gap,
             sc(s3 / safe**3) * gap)
 
@@ -190,27 +225,83 @@ def blended_offsets(start, target, elapsed, duration):
 # --- References ----------------------------------------------------------------------------------
 
 
-def heading_rates(p1, p2, p3, p4):
-    """Tangent heading of a curve and its first three time derivatives from ``p', .., p''''``."""
+def turn_rates(p1, p2, p3, p4):
+    """Turn rate ``w`` of a curve's tangent and its first two time derivatives, from the
+    curve's derivatives ``p', .., p''''``."""
     speed2 = np.maximum(_dot(p1, p1), MIN_SPEED**2)
     x, x1, x2 = _cross(p1, p2), _cross(p1, p3), _cross(p2, p3) + _cross(p1, p4)
     q1, q2 = 2 * _dot(p1, p2), 2 * (_dot(p2, p2) + _dot(p1, p3))
     w = x / speed2
     w1 = x1 / speed2 - x * q1 / speed2**2
     w2 = x2 / speed2 - 2 * x1 * q1 / speed2**2 - x * q2 / speed2**2 + 2 * x * q1**2 / speed2**3
-    return np.arctan2(p1[..., 1], p1[..., 0]), w, w1, w2
+    return w, w1, w2
 
 
-def slot_curve(path_derivs, heading, offsets):
+def heading_rates(p1, p2, p3, p4):
+    """Tangent heading of a curve and its first three time derivatives from ``p', .., p''''``."""
+    return (np.arctan2(p1[..., 1], p1[..., 0]),) + turn_rates(p1, p2, p3, p4)
+
+
+class PathFrame(NamedTuple):
+    """The formation frame at times ``t`` (shape ``(B,)``): the leader path's derivatives
+    ``p = (p, p', p'', p''')``, each ``(B, 2)``; its unit tangent ``cos, sin`` (the frame's
+    x-axis, eq 23) and turn rate with two derivatives ``w, w1, w2``, each ``(B,)``, or ``None``
+    on a straight path (exactly zero)."""
+
+    p: tuple
+    cos: np.ndarray
+    sin: np.ndarray
+    w: np.ndarray | None
+    w1: np.ndarray | None
+    w2: np.ndarray | None
+
+    def packed(self) -> np.ndarray:
+        """The frame as one array ``(B, 10)``, or ``(B, 13)`` on a curved path: columns
+        ``p, p', p'', p''', cos, sin[, w, w1, w2]`` (so a table of frames is indexed at once)."""
+        cols = [*self.p, self.cos[..., None], self.sin[..., None]]
+        if self.w is not None:
+            cols += [self.w[..., None], self.w1[..., None], self.w2[..., None]]
+        return np.concatenate(cols, -1)
+
+    @staticmethod
+    def unpacked(rows) -> PathFrame:
+        """The inverse of :meth:`packed` (views into ``rows``)."""
+        p = tuple(rows[..., 2 * k:2 * k + 2] for k in range(4))
+        curved = rows.shape[-1] > 10
+        rates = (rows[..., 10], rows[..., 11], rows[..., 12]) if curved else (None,) * 3
+        return PathFrame(p, rows[..., 8], rows[..., 9], *rates)
+
+
+def path_frame(path, t) -> PathFrame:
+    """Evaluate the leader ``path`` at times ``t``: its derivatives and heading (eq 23's frame).
+
+    A path with ``straight = True`` (:class:`LinePath`) has no turn rates to compute."""
+    derivs = path(t)
+    cos, sin = unit_tangent(derivs[1])
+    rates = (None,) * 3 if getattr(path, "straight", False) else turn_rates(*derivs[1:])
+    return PathFrame(tuple(derivs[:4]), cos, sin, *rates)
+
+
+def slot_curve(frame: PathFrame, offsets):
     """Derivatives 0..3 of the slot's axle-midpoint curve ``p(t) + R(theta_r) o(t)`` (eq 23).
 
-    ``heading = (theta, w, w', w'')`` of the path; ``offsets = (o, o', o'', o''')``.  With
-    ``R' = w R J`` and ``J^2 = -1``:
+    ``frame`` is the path's :class:`PathFrame` at ``(B,)`` times; ``offsets = (o, o', o'', o''')``
+    ``(B, N, 2)``, the rates ``None`` for fixed slots.  With ``R' = w R J`` and ``J^2 = -1``:
     ``(Ro)' = R(wJo + o')``, ``(Ro)'' = R(-w^2 o + 2wJo' + w'Jo + o'')``,
     ``(Ro)''' = R(-w^3 Jo - 3w^2 o' - 3ww'o + 3wJo'' + 3w'Jo' + w''Jo + o''')``.
+    On a straight path (constant velocity) with fixed slots, a rigid motion, every term but
+    ``o`` vanishes: the curve moves at the path's velocity ``p'``, shaped ``(B, 1, 2)`` to
+    broadcast over the robots, and its higher rates are ``None`` (zero).
     """
-    th, w, w1, w2 = (a[..., None, None] for a in heading)
+    p0, p1, p2, p3 = (p[..., None, :] for p in frame.p)
+    c, s = frame.cos[..., None], frame.sin[..., None]
     o, o1, o2, o3 = offsets
+    if frame.w is None and o1 is None:
+        return p0 + _rotate(c, s, o), p1, None, None
+    zero = np.zeros_like(o)
+    o1, o2, o3 = (zero if a is None else a for a in (o1, o2, o3))
+    w, w1, w2 = ((np.zeros_like(frame.cos) if a is None else a)[..., None, None]
+                 for a in (frame.w, frame.w1, frame.w2))
     Jo, Jo1, Jo2 = _perp(o), _perp(o1), _perp(o2)
     local = (
         o,
@@ -218,34 +309,48 @@ def slot_curve(path_derivs, heading, offsets):
         -(w**2) * o + 2 * w * Jo1 + w1 * Jo + o2,
         -(w**3) * Jo - 3 * w**2 * o1 - 3 * w * w1 * o + 3 * w * Jo2 + 3 * w1 * Jo1 + w2 * Jo + o3,
     )
-    theta = th[..., 0]
-    return tuple(p[..., None, :] + _rot(theta, l) for p, l in zip(path_derivs, local))
+    return tuple(p + _rotate(c, s, v) for p, v in zip((p0, p1, p2, p3), local, strict=True))
 
 
-def unicycle_reference(c0, c1, c2, c3, d):
+class References(NamedTuple):
+    """Every robot's reference at one instant: ``pose (..., N, 3)`` of its reference point,
+    ``rates (..., N, 4) = (v_r, w_r, dv_r/dt, dw_r/dt)``, and ``cos, sin`` of ``theta_r``
+    (broadcastable to ``(..., N)``), so that users need no trigonometry."""
+
+    pose: np.ndarray
+    rates: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+
+
+def unicycle_reference(c0, c1, c2, c3, d) -> References:
     """The reference a unicycle makes driving along a curve with its point ``d`` ahead.
 
-    From the curve's derivatives ``c0..c3`` (axle midpoint): pose ``(x_r, y_r, theta_r)`` of
+    From the curve's derivatives ``c0..c3`` (axle midpoint; ``c1..c3`` may broadcast against
+    ``c0``, and ``c2 = c3 = None`` means a constant velocity): pose ``(x_r, y_r, theta_r)`` of
     the reference point, ``(v_r, w_r)`` and ``(dv_r/dt, dw_r/dt)``.  By construction
     ``d(x_r, y_r)/dt = v_r h + d w_r n = S_xy(theta_r) (v_r, w_r)``.
     """
     speed2 = np.maximum(_dot(c1, c1), MIN_SPEED**2)
-    speed = np.sqrt(speed2)
-    theta = np.arctan2(c1[..., 1], c1[..., 0])
-    x = _cross(c1, c2)
-    w = x / speed2
-    v_dot = _dot(c1, c2) / speed
-    w_dot = _cross(c1, c3) / speed2 - 2 * x * _dot(c1, c2) / speed2**2
-    ahead = d * np.stack([np.cos(theta), np.sin(theta)], -1)
-    pose = np.concatenate([c0 + ahead, theta[..., None]], -1)
-    return pose, np.stack([speed, w, v_dot, w_dot], -1)
+    shape = c0.shape[:-1]
+    rates = np.zeros(shape + (4,))
+    rates[..., 0] = speed = np.sqrt(speed2)
+    if c2 is not None:
+        x = _cross(c1, c2)
+        rates[..., 1] = x / speed2  # w_r
+        rates[..., 2] = _dot(c1, c2) / speed  # dv_r/dt
+        rates[..., 3] = _cross(c1, c3) / speed2 - 2 * x * _dot(c1, c2) / speed2**2  # dw_r/dt
+    cos, sin = unit_tangent(c1)
+    pose = np.empty(shape + (3,))
+    pose[..., 0] = c0[..., 0] + d * cos
+    pose[..., 1] = c0[..., 1] + d * sin
+    pose[..., 2] = np.arctan2(c1[..., 1], c1[..., 0])
+    return References(pose, rates, cos, sin)
 
 
 def formation_references(path, t, offsets, d):
     """References for every robot at times ``t`` (``(B,)``) given slot ``offsets`` (tuple of
-    four ``(B, N, 2)`` arrays, value and three rates).  Returns ``pose (B, N, 3)`` and
-    ``ref (B, N, 4) = (v_r, w_r, dv_r/dt, dw_r/dt)``."""
-    derivs = path(t)
-    heading = heading_rates(*derivs[1:])
-    curve = slot_curve(derivs[:4], heading, offsets)
-    return unicycle_reference(*curve, d)
+    four ``(B, N, 2)`` arrays, value and three rates; the rates may be ``None``).  Returns
+    ``pose (B, N, 3)`` and ``ref (B, N, 4) = (v_r, w_r, dv_r/dt, dw_r/dt)``."""
+    refs = unicycle_reference(*slot_curve(path_frame(path, t), offsets), d)
+    return refs.pose, refs.rates

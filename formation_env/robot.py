@@ -129,12 +129,13 @@ def input_matrix(theta, wheel_radius, half_axle):
 def kinematics(state, d):
     """``dq/dt = S(q) [v, omega]`` (eqs 7, 13) for states ``(..., 5)``; returns ``(..., 3)``."""
     theta, v, w = state[..., 2], state[..., 3], state[..., 4]
-    return np.stack(_point_velocity(theta, v, w, d) + (w,), -1)
+    return np.stack(_point_velocity(np.cos(theta), np.sin(theta), v, w, d) + (w,), -1)
 
 
-def _point_velocity(theta, v, w, d):
-    c, s = np.cos(theta), np.sin(theta)
-    return v * c - d * w * s, v * s + d * w * c
+def _point_velocity(c, s, v, w, d):
+    """``dP/dt = v h + d w n`` (eq 7) from the heading's ``c = cos theta``, ``s = sin theta``."""
+    dw = d * w
+    return v * c - dw * s, v * s + dw * c
 
 
 def generalized_wheel_force(f_right, f_left, half_axle):
@@ -155,6 +156,29 @@ def friction(v, w, plant: Plant):
     return generalized_wheel_force(fr, fl, plant.half_axle)
 
 
+def torque_force(torque, plant: Plant):
+    """``Bbar tau = [(tau_r + tau_l) / r, R (tau_r - tau_l) / r]`` (eq 16) for wheel torques
+    ``(..., 2)``."""
+    tr, tl = torque[..., 0], torque[..., 1]
+    return (tr + tl) / plant.wheel_radius, plant.half_axle * (tr - tl) / plant.wheel_radius
+
+
+def acceleration(v, w, force, plant: Plant, coriolis_on: bool = True, friction_on: bool = True):
+    """``dv/dt = Mbar^-1 (Bbar tau - Vbar v - Fbar)`` (eq 14, erratum 6) from ``force = Bbar tau``.
+
+    ``coriolis_on``/``friction_on`` may be ``False`` when those coefficients are all zero: the
+    terms are then skipped, which changes no bit of the result.
+    """
+    force_v, force_w = force
+    if coriolis_on:
+        force_v = force_v - plant.coriolis * w * w
+    if friction_on:
+        fv, fw = friction(v, w, plant)
+        force_v = force_v - fv
+        force_w = force_w - fw
+    return force_v / plant.mbar_v, force_w / plant.mbar_w
+
+
 def derivative(state, torque, plant: Plant, friction_on: bool = True):
     """Time derivative of ``[x, y, theta, v, omega]`` under wheel torques ``(..., 2)``.
 
@@ -162,16 +186,32 @@ def derivative(state, torque, plant: Plant, friction_on: bool = True):
     the disturbance ``taubar_d`` enters through ``torque`` (it is a wheel torque too).
     """
     theta, v, w = state[..., 2], state[..., 3], state[..., 4]
-    xdot, ydot = _point_velocity(theta, v, w, plant.d)
-    tr, tl = torque[..., 0], torque[..., 1]
-    force_v = (tr + tl) / plant.wheel_radius - plant.coriolis * w * w
-    force_w = plant.half_axle * (tr - tl) / plant.wheel_radius
-    if friction_on:
-        fv, fw = friction(v, w, plant)
-        force_v = force_v - fv
-        force_w = force_w - fw
-    return np.stack(np.broadcast_arrays(xdot, ydot, w, force_v / plant.mbar_v,
-                                        force_w / plant.mbar_w), -1)
+    xdot, ydot = _point_velocity(np.cos(theta), np.sin(theta), v, w, plant.d)
+    dv, dw = acceleration(v, w, torque_force(torque, plant), plant, True, friction_on)
+    return np.stack(np.broadcast_arrays(xdot, ydot, w, dv, dw), -1)
+
+
+def _rk4_derivative(z, accel, force, plant, coriolis_on, friction_on):
+    """:func:`derivative` for :func:`rk4_step`: the same numbers with fewer array operations.
+
+    Component-major: ``z = (theta, v, omega)`` rows ``(3, ...)`` (the derivative depends on
+    nothing else); returns rows ``(5, ...)``.  ``force = Bbar tau`` is computed once per step,
+    and ``accel`` ``(2, ...)`` is the acceleration when it does not depend on the state (no
+    Coriolis term, no friction), else ``None``.
+    """
+    theta, v, w = z[0], z[1], z[2]
+    out = np.empty((5,) + z.shape[1:])
+    out[0], out[1] = _point_velocity(np.cos(theta), np.sin(theta), v, w, plant.d)  # eq 7
+    out[2] = w
+    if accel is None:
+        out[3], out[4] = acceleration(v, w, force, plant, coriolis_on, friction_on)
+    else:
+        out[3:] = accel
+    return out
+
+
+def _any(a) -> bool:
+    return bool(a.any()) if isinstance(a, np.ndarray) else bool(a)
 
 
 def wrap_angle(angle):
@@ -179,21 +219,42 @@ def wrap_angle(angle):
     return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
 
 
-def rk4_step(state, torque, plant: Plant, dt: float, substeps: int = 1):
+def rk4_step(state, torque, plant: Plant, dt: float, substeps: int = 1, *,
+             friction_on: bool | None = None, coriolis_on: bool | None = None):
     """Advance ``state`` by ``dt`` with ``substeps`` classical RK4 steps, torque held constant.
 
-    Heading is wrapped to (-pi, pi] once at the end.
+    Heading is wrapped to (-pi, pi] once at the end.  Returns a new array.  ``friction_on`` and
+    ``coriolis_on`` say whether ``plant`` has any friction or reduced Coriolis coefficient
+    (found out when ``None``; a caller that knows saves the look).
     """
-    friction_on = bool(np.any(plant.viscous) or np.any(plant.coulomb))
+    if friction_on is None:
+        friction_on = _any(plant.viscous) or _any(plant.coulomb)
+    if coriolis_on is None:
+        coriolis_on = _any(plant.coriolis)
+    state, torque = np.asarray(state, dtype=float), np.asarray(torque, dtype=float)
+    lead = state.shape[:-1]
+    if torque.shape[:-1] != lead or np.shape(plant.mbar_v) not in ((), lead):
+        fields = (torque[..., 0], plant.mbar_v, plant.mbar_w, plant.coriolis, plant.viscous,
+                  plant.coulomb, plant.d)  # inputs may broadcast to a larger batch
+        lead = np.broadcast_shapes(lead, *(np.shape(a) for a in fields))
+        state = np.broadcast_to(state, lead + state.shape[-1:])
+    force = torque_force(torque, plant)
+    accel = None
+    if not (coriolis_on or friction_on):  # then the acceleration is the same at every stage
+        accel = np.empty((2,) + lead)
+        accel[0], accel[1] = acceleration(None, None, force, plant, False, False)
+    ndim = state.ndim
+    y = state.transpose(ndim - 1, *range(ndim - 1)).copy()  # component-major rows (5, ...)
     h = dt / substeps
+    args = (accel, force, plant, coriolis_on, friction_on)
     for _ in range(substeps):
-        k1 = derivative(state, torque, plant, friction_on)
-        k2 = derivative(state + 0.5 * h * k1, torque, plant, friction_on)
-        k3 = derivative(state + 0.5 * h * k2, torque, plant, friction_on)
-        k4 = derivative(state + h * k3, torque, plant, friction_on)
-        state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    state[..., 2] = wrap_angle(state[..., 2])
-    return state
+        k1 = _rk4_derivative(y[2:], *args)
+        k2 = _rk4_derivative(y[2:] + 0.5 * h * k1[2:], *args)
+        k3 = _rk4_derivative(y[2:] + 0.5 * h * k2[2:], *args)
+        k4 = _rk4_derivative(y[2:] + h * k3[2:], *args)
+        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    y[2] = wrap_angle(y[2])
+    return np.ascontiguousarray(y.transpose(*range(1, ndim), 0))
 
 
 def axle_midpoint(state, d):
@@ -204,4 +265,6 @@ def axle_midpoint(state, d):
 
 def point_velocity(state, d):
     """World velocity of the reference point ``(x, y)``, ``(..., 2)``."""
-    return np.stack(_point_velocity(state[..., 2], state[..., 3], state[..., 4], d), -1)
+    theta = state[..., 2]
+    return np.stack(_point_velocity(np.cos(theta), np.sin(theta), state[..., 3], state[..., 4],
+                                    d), -1)

@@ -10,6 +10,8 @@ only at reset to draw that episode's disturbances, so a batch equals separate ru
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from gymnasium.utils import seeding
 
@@ -35,6 +37,12 @@ def observation_bounds(num_robots: int, num_tasks: int) -> np.ndarray:
                            np.tile(NEIGHBOUR_BOUNDS, num_robots - 1)])
 
 
+def _hypot(x, y):
+    """``sqrt(x^2 + y^2)``, the same bits as ``np.linalg.norm`` of ``(x, y)`` (``np.hypot`` is
+    not: it rescales, and it is slower)."""
+    return np.sqrt(x * x + y * y)
+
+
 def unpack_observation(obs, num_robots: int, num_tasks: int):
     """Split observations ``(..., obs_dim)`` into the controller's inputs (float64)."""
     obs = np.asarray(obs, dtype=float)
@@ -56,6 +64,35 @@ def controller_from_observation(obs, num_robots: int, num_tasks: int, gains: con
     mask = np.ones(rel_pos.shape[:-1], dtype=bool)
     return control.reference_torque(e1, e2, s3, c3, v, w, ref, -rel_pos, -rel_vel, mask, gains,
                                     nominal)
+
+
+class Snapshot(NamedTuple):
+    """What ``observe``, ``measurements`` and ``reference_torques`` derive from the state at one
+    instant, computed once by :meth:`Simulation.snapshot` and shared: every robot's reference
+    (:class:`formation_env.formation.References`), its heading's unit vector ``heading (B, N, 2)
+    = (cos theta, sin theta)`` and the position and world velocity of its reference point
+    ``motion (B, N, 4) = (x, y, dx/dt, dy/dt)``, of the environments ``ids`` (all by default).
+    Valid until the state changes (a step, a reset, a leader assignment)."""
+
+    refs: formation.References
+    heading: np.ndarray
+    motion: np.ndarray
+    ids: slice | np.ndarray = slice(None)
+
+    @property
+    def cos(self):
+        return self.heading[..., 0]
+
+    @property
+    def sin(self):
+        return self.heading[..., 1]
+
+    @property
+    def velocity(self):
+        return self.motion[..., 2:]
+
+
+FRAME_TABLE_LIMIT = 1 << 20  # steps; beyond this the path is evaluated directly, not tabulated
 
 
 class Simulation:
@@ -88,10 +125,28 @@ class Simulation:
         self.capable = s.capable()
         self.zone_task = np.array([self.tasks.index(z.task) for z in s.zones], dtype=int)
         self.specialist = np.array([z.leader for z in s.zones], dtype=int)
+        self._robot_index = np.arange(N)
         self.others = np.array([[j for j in range(N) if j != i] for i in range(N)],
                                dtype=int).reshape(N, N - 1)
         self.obs_size = observation_size(N, len(self.tasks))
+        self.observation_high = observation_bounds(N, len(self.tasks)).astype(np.float32)
+        self.observation_low = -self.observation_high
         self._pairs = np.triu_indices(N, 1)
+        # (env, robot) bin of both robots of every pair, to sum pair terms per robot
+        self._pair_bins = (np.arange(B)[:, None] * N + np.concatenate(self._pairs)).ravel()
+        flags = np.zeros((len(s.zones) + 1, N, 1 + len(self.tasks)))  # zone -> has_skill, task
+        flags[:-1, :, 0] = self.capable
+        flags[np.arange(len(s.zones)), :, 1 + self.zone_task] = 1.0
+        self._zone_flags = flags
+        self._frames = None  # formation.PathFrame at steps 0, 1, ..., filled on demand
+        self._start = None  # (first zone, leader, slots) at the start of every episode
+        self._start_pose = None  # the reference poses at t = 0, when the scenario has no starts
+        self._disturbed = s.disturbance.active
+        self._zone_bounds = zones.zone_bounds(self.rects)
+        self._switch_bounds = zones.zone_bounds(self.rects, s.control.switch_margin)
+        self._env_index = np.arange(B)
+        self._task_led = np.concatenate([self.capable, np.zeros((1, N), bool)])  # [zone, leader]
+        self._path_end = self.episode_time - 1e-9
 
         self.state = np.zeros((B, N, robot.STATE_DIM))
         self.time = np.zeros(B)
@@ -110,6 +165,7 @@ class Simulation:
                            self.nominal.half_axle, self.nominal.d, 0.0 * ones, 0.0 * ones)
         self.disturbance = np.zeros((B, N, 4, 2))  # bias, amplitude, frequency [Hz], phase
         self.np_random = [None] * B
+        self._plant_terms = dict(friction_on=False, coriolis_on=bool(self.plant.coriolis.any()))
 
     # --- reset -----------------------------------------------------------------------------------
 
@@ -125,16 +181,17 @@ class Simulation:
         for k, b in enumerate(ids):
             if seeds[k] is not None or self.np_random[b] is None:
                 self.np_random[b], _ = seeding.np_random(seeds[k])
-            self._draw_disturbance(b, self.np_random[b])
+        self._draw_disturbance(ids, [self.np_random[b] for b in ids])
         self.time[ids] = 0.0
         self.steps[ids] = 0
         self.switch_time[ids] = 0.0
         self._start_formation(ids)
         if poses is None:
             start = [r.start for r in self.scenario.robots]
-            if start[0] is None:
-                pose_r, _ = self.references(ids)
-                start = pose_r
+            if start[0] is None:  # on the references at t = 0: the same every episode
+                if self._start_pose is None:
+                    self._start_pose = self.references(ids[:1])[0][0]
+                start = self._start_pose
             self.state[ids, :, :3] = start
         else:
             self.state[ids, :, :3] = poses
@@ -143,10 +200,13 @@ class Simulation:
         self._enter_start_zone(ids)
 
     def _start_formation(self, ids):
-        s = self.scenario
-        first = zones.zone_of(self.path(0.0)[0], self.rects)
-        leader = self.specialist[first] if first != zones.NO_ZONE else s.initial_leader
-        slots = zones.exchange_slots(np.arange(self.num_robots), 0, leader)
+        if self._start is None:  # the same for every episode: computed once
+            first = zones.zone_of(self.path(0.0)[0], self.rects)
+            leader = (self.specialist[first] if first != zones.NO_ZONE
+                      else self.scenario.initial_leader)
+            self._start = first, leader, zones.exchange_slots(np.arange(self.num_robots), 0,
+                                                              leader)
+        first, leader, slots = self._start
         self.leader[ids] = leader
         self.slots[ids] = slots
         self.active_zone[ids] = first
@@ -165,22 +225,30 @@ class Simulation:
                 self.offset_start[b] = self.offset_target[b]
             self._before_switch[b] = None
 
-    def _draw_disturbance(self, b, rng):
-        """One fixed-size draw per episode, whatever is enabled, so streams never shift."""
+    def _draw_disturbance(self, ids, rngs):
+        """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``,
+        whatever is enabled, so streams never shift."""
         dist, n = self.scenario.disturbance, self.num_robots
-        u = rng.random((n, 12))
-        lerp = (lambda rng_, x: rng_[0] + (rng_[1] - rng_[0]) * x)
-        payload = lerp(dist.payload, u[:, 0])
-        self.plant.mbar_v[b] = self.nominal.mbar_v * (1.0 + payload)
-        self.plant.mbar_w[b] = self.nominal.mbar_w * (1.0 + payload)
-        self.plant.coriolis[b] = self.nominal.coriolis * (1.0 + payload)
-        self.plant.viscous[b] = lerp(dist.viscous, u[:, 1])
-        self.plant.coulomb[b] = lerp(dist.coulomb, u[:, 2])
-        sign = np.where(u[:, 3:5] < 0.5, -1.0, 1.0)
-        self.disturbance[b, :, 0] = sign * lerp(dist.torque_bias, u[:, 5:7]) * self.torque_limit
-        self.disturbance[b, :, 1] = lerp(dist.torque_amplitude, u[:, 7:9]) * self.torque_limit
-        self.disturbance[b, :, 2] = lerp(dist.torque_frequency, u[:, 9:11])
-        self.disturbance[b, :, 3] = 2.0 * np.pi * u[:, 11:12]
+        u = np.stack([rng.random((n, 12)) for rng in rngs])  # (envs, N, 12)
+
+        def lerp(bounds, x):
+            return bounds[0] + (bounds[1] - bounds[0]) * x
+
+        payload = lerp(dist.payload, u[..., 0])
+        self.plant.mbar_v[ids] = self.nominal.mbar_v * (1.0 + payload)
+        self.plant.mbar_w[ids] = self.nominal.mbar_w * (1.0 + payload)
+        self.plant.coriolis[ids] = self.nominal.coriolis * (1.0 + payload)
+        self.plant.viscous[ids] = lerp(dist.viscous, u[..., 1])
+        self.plant.coulomb[ids] = lerp(dist.coulomb, u[..., 2])
+        sign = np.where(u[..., 3:5] < 0.5, -1.0, 1.0)
+        self.disturbance[ids, :, 0] = (sign * lerp(dist.torque_bias, u[..., 5:7])
+                                       * self.torque_limit)
+        self.disturbance[ids, :, 1] = lerp(dist.torque_amplitude, u[..., 7:9]) * self.torque_limit
+        self.disturbance[ids, :, 2] = lerp(dist.torque_frequency, u[..., 9:11])
+        self.disturbance[ids, :, 3] = 2.0 * np.pi * u[..., 11:12]
+        plant = self.plant  # which terms the plant has, for robot.rk4_step
+        self._plant_terms = dict(friction_on=bool(plant.viscous.any() or plant.coulomb.any()),
+                                 coriolis_on=bool(plant.coriolis.any()))
 
     # --- references and control ------------------------------------------------------------------
 
@@ -190,81 +258,121 @@ class Simulation:
                                          self.time[ids] - self.switch_time[ids],
                                          self.scenario.control.reform_time)
 
+    def path_frame(self, ids=slice(None)) -> formation.PathFrame:
+        """The leader path's frame at the envs' current times.  Time is ``steps * dt``, so the
+        frame comes from a table over step indices, filled on demand with the very numbers
+        :func:`formation.path_frame` gives at those times."""
+        steps = self.steps[ids]
+        last = int(steps.max()) if steps.size else 0
+        if last >= FRAME_TABLE_LIMIT:
+            return formation.path_frame(self.path, self.time[ids])
+        if self._frames is None or last >= len(self._frames):
+            count = min(max(2 * last + 2, self.scenario.max_steps + 2), FRAME_TABLE_LIMIT)
+            self._frames = formation.path_frame(self.path, np.arange(count) * self.dt).packed()
+        return formation.PathFrame.unpacked(self._frames[steps])
+
+    def reference_state(self, ids=slice(None)) -> formation.References:
+        """Every robot's reference now (pose, rates, heading's cos and sin), eqs (23-26)."""
+        curve = formation.slot_curve(self.path_frame(ids), self.slot_offsets(ids))
+        return formation.unicycle_reference(*curve, self.d)
+
     def references(self, ids=slice(None)):
         """Reference pose ``(B, N, 3)`` and ``(v_r, w_r, dv_r, dw_r)`` ``(B, N, 4)`` now."""
-        return formation.formation_references(self.path, self.time[ids], self.slot_offsets(ids),
-                                              self.d)
+        refs = self.reference_state(ids)
+        return refs.pose, refs.rates
+
+    def snapshot(self, ids=slice(None)) -> Snapshot:
+        """The derived quantities of the current state of environments ``ids`` (all by default),
+        to share between the calls of a step."""
+        state = self.state[ids]
+        heading = np.empty(state.shape[:-1] + (2,))
+        c = np.cos(state[..., 2], out=heading[..., 0])
+        s = np.sin(state[..., 2], out=heading[..., 1])
+        motion = np.empty(state.shape[:-1] + (4,))
+        motion[..., :2] = state[..., :2]
+        motion[..., 2], motion[..., 3] = robot._point_velocity(c, s, state[..., 3], state[..., 4],
+                                                               self.d)
+        return Snapshot(self.reference_state(ids), heading, motion, ids)
 
     def disturbance_torque(self):
         """Wheel disturbance ``tau_d(t) = bias + A sin(2 pi f t + phase)``, ``(B, N, 2)``."""
         bias, amp, freq, phase = np.moveaxis(self.disturbance, 2, 0)
         return bias + amp * np.sin(2.0 * np.pi * freq * self.time[:, None, None] + phase)
 
-    def observe(self):
-        """Raw float64 observations ``(B, N, obs_dim)`` (layout in ``env.py``), unclipped."""
-        B, N = self.num_envs, self.num_robots
-        pose_r, ref = self.references()
-        q = self.state[..., :3]
-        e1, e2, e3 = control.tracking_error(q, pose_r)
+    def observe(self, snap: Snapshot | None = None):
+        """Raw float64 observations ``(B, N, obs_dim)`` (layout in ``env.py``), unclipped, of
+        the environments of ``snap`` (all of them by default)."""
+        snap = self.snapshot() if snap is None else snap
+        state = self.state[snap.ids]
+        B, N, k, T = len(state), self.num_robots, len(OWN), len(self.tasks)
+        refs, heading = snap.refs, (snap.cos, snap.sin)
+        e1, e2, _ = control.tracking_error(state, refs.pose, heading)
         obs = np.empty((B, N, self.obs_size))
-        obs[..., 0:2] = self.state[..., 3:5]
+        # written column by column: strided (B, N) copies are much faster than (B, N, 2..4)
+        obs[..., 0], obs[..., 1] = state[..., 3], state[..., 4]
         obs[..., 2], obs[..., 3] = e1, e2
-        obs[..., 4], obs[..., 5] = np.sin(e3), np.cos(e3)
-        obs[..., 6:10] = ref
-        obs[..., 10] = np.arange(N) == self.leader[:, None]
-        zone = self.active_zone
-        has_zone = zone != zones.NO_ZONE
-        capable = np.where(has_zone[:, None], self.capable[np.maximum(zone, 0)], False)
-        obs[..., 11] = capable
-        k = len(OWN)
-        obs[..., k:k + len(self.tasks)] = 0.0
-        if len(self.tasks):
-            task = self.zone_task[np.maximum(zone, 0)]
-            obs[np.arange(B)[has_zone], :, k + task[has_zone]] = 1.0
-        rel_pos, rel_vel = self._neighbours()
-        obs[..., k + len(self.tasks):] = np.concatenate([rel_pos, rel_vel], -1).reshape(B, N, -1)
+        obs[..., 4], obs[..., 5] = control.heading_error(heading, (refs.cos, refs.sin))
+        rates = refs.rates
+        obs[..., 6], obs[..., 7], obs[..., 8], obs[..., 9] = (rates[..., q] for q in range(4))
+        obs[..., 10] = self._robot_index == self.leader[snap.ids, None]
+        flags = self._zone_flags[self.active_zone[snap.ids]]  # has_skill, task one-hot
+        for q in range(1 + T):
+            obs[..., 11 + q] = flags[..., q]
+        self._neighbours(snap, obs[..., k + T:].reshape(B, N, N - 1, len(NEIGHBOUR)))
         return obs
 
-    def _neighbours(self):
-        """``R_i^T (P_j - P_i)`` and ``R_i^T (dP_j - dP_i)`` for ``j != i``: ``(B, N, N-1, 2)``."""
-        P = self.state[..., :2]
-        Pdot = robot.point_velocity(self.state, self.d)
-        theta = self.state[..., 2:3, None]  # (B, N, 1, 1)
-        c, s = np.cos(theta[..., 0]), np.sin(theta[..., 0])
-        idx = self.others
-        rel = P[:, idx] - P[:, :, None]
-        rel_dot = Pdot[:, idx] - Pdot[:, :, None]
+    def _neighbours(self, snap: Snapshot, out):
+        """``R_i^T (P_j - P_i)`` and ``R_i^T (dP_j - dP_i)`` for ``j != i`` into ``out``
+        ``(B, N, N-1, 4)``, rows ``(dx, dy, dvx, dvy)``."""
+        rel = snap.motion[:, self.others] - snap.motion[:, :, None]  # world frame
+        c, s = snap.cos[..., None, None], snap.sin[..., None, None]
+        x, y = rel[..., 0::2], rel[..., 1::2]  # (dx, dvx) and (dy, dvy)
+        out[..., 0::2] = c * x + s * y
+        out[..., 1::2] = c * y - s * x
 
-        def to_body(vec):
-            return np.stack([c * vec[..., 0] + s * vec[..., 1], -s * vec[..., 0] + c * vec[..., 1]],
-                            -1)
-
-        return to_body(rel), to_body(rel_dot)
-
-    def reference_torques(self):
+    def reference_torques(self, snap: Snapshot | None = None):
         """The built-in controller (the paper's): wheel torques ``(B, N, 2)`` [N m], unclipped."""
-        return controller_from_observation(self.observe(), self.num_robots, len(self.tasks),
+        return controller_from_observation(self.observe(snap), self.num_robots, len(self.tasks),
                                            self.gains, self.nominal)
+
+    def observations(self, snap: Snapshot | None = None):
+        """The envs' observations: :meth:`observe` as float32, clipped into
+        ``[-observation_high, observation_high]`` (what ``env.py`` and ``vector.py`` return);
+        ``snap = sim.snapshot(ids)`` gives those of environments ``ids`` only."""
+        obs = self.observe(snap).astype(np.float32)
+        np.minimum(obs, self.observation_high, out=obs)  # clip; cheaper than np.clip
+        return np.maximum(obs, self.observation_low, out=obs)
+
+    def episode_end(self, m, max_cycles):
+        """``(terminated, truncated)`` ``(B,)`` after a step, from measurements ``m``.
+
+        Terminated: the path is complete, or two bodies overlap and the scenario has
+        ``terminate_on_collision``.  Truncated: ``max_cycles`` steps taken and not terminated.
+        """
+        terminated = m["path_complete"] | (self.scenario.terminate_on_collision & m["collision"])
+        return terminated, ~terminated & (self.steps >= max_cycles)
 
     # --- stepping --------------------------------------------------------------------------------
 
     def step(self, torque):
-        """Apply wheel torques ``(B, N, 2)`` [N m] for one ``dt``; returns this step's switch events.
+        """Apply wheel torques ``(B, N, 2)`` [N m] for one ``dt``; returns the step's switch events.
 
         The plant saturates them at ``torque_limit``, then adds the disturbance torque.
         """
-        applied = np.clip(torque, -self.torque_limit, self.torque_limit)
-        if self.scenario.disturbance.active:
+        applied = np.minimum(np.maximum(torque, -self.torque_limit), self.torque_limit)  # clip
+        if self._disturbed:
             applied = applied + self.disturbance_torque()
-        self.state = robot.rk4_step(self.state, applied, self.plant, self.dt, self.substeps)
+        self.state = robot.rk4_step(self.state, applied, self.plant, self.dt, self.substeps,
+                                    **self._plant_terms)
         self.steps += 1
         self.time = self.steps * self.dt
         return self._update_zones()
 
     def _update_zones(self):
         centre = zones.formation_centre(self.state[..., :2])
-        self.current_zone = zones.zone_of(centre, self.rects)
-        now = zones.zone_of(centre, self.rects, self.scenario.control.switch_margin)
+        self.current_zone = zones.zone_index(centre, *self._zone_bounds)
+        now = (zones.zone_index(centre, *self._switch_bounds)
+               if self.scenario.control.switch_margin else self.current_zone)
         entered = np.flatnonzero((now != zones.NO_ZONE) & (now != self.active_zone))
         return [self._switch(int(b), int(now[b])) for b in entered]
 
@@ -321,44 +429,55 @@ class Simulation:
 
     # --- measurements ----------------------------------------------------------------------------
 
-    def measurements(self):
-        """Per-step figures shared by rewards, infos, metrics and tests (arrays over envs)."""
-        P = self.state[..., :2]
-        pose_r, _ = self.references()
+    def measurements(self, snap: Snapshot | None = None):
+        """Per-step figures shared by rewards, infos, metrics and tests (arrays over envs);
+        ``snap`` must be a snapshot of every environment."""
+        snap = self.snapshot() if snap is None else snap
+        if not (isinstance(snap.ids, slice) and snap.ids == slice(None)):
+            raise ValueError("measurements: expected a snapshot of every environment, "
+                             "sim.snapshot() without ids")
+        B, N = self.num_envs, self.num_robots
+        # coordinates leading, (4, B, N): x, y of the reference points, then of the axle
+        # midpoints (body centres); much faster than (B, N, 2) arithmetic for large batches
+        x, y = self.state[..., 0], self.state[..., 1]
+        points = np.empty((4, B, N))
+        points[0], points[1] = x, y
+        points[2], points[3] = x - snap.cos * self.d, y - snap.sin * self.d
         i, j = self._pairs
-        sep = np.linalg.norm(P[:, i] - P[:, j], axis=-1)  # (B, pairs)
-        body = robot.axle_midpoint(self.state, self.d)
-        gap = np.linalg.norm(body[:, i] - body[:, j], axis=-1) - 2 * self.scenario.model.body_radius
+        delta = points[..., i] - points[..., j]  # (4, B, pairs)
+        delta *= delta
+        dist = np.sqrt(delta[0::2] + delta[1::2])  # (2, B, pairs), as np.linalg.norm
+        sep, gap = dist[0], dist[1] - 2 * self.scenario.model.body_radius
         hit = gap < 0.0
-        collided = np.zeros((self.num_envs, self.num_robots), dtype=bool)
-        np.logical_or.at(collided, (slice(None), i), hit)
-        np.logical_or.at(collided, (slice(None), j), hit)
-        err = P - pose_r[..., :2]
-        tracking = np.linalg.norm(err, axis=-1)
+        collided = self._per_robot(hit) > 0.0
+        pose = snap.refs.pose
+        err_x, err_y = x - pose[..., 0], y - pose[..., 1]
         lead = self.leader
-        rows = np.arange(self.num_envs)
-        shape_err = err - err[rows, lead][:, None]
-        followers = np.arange(self.num_robots) != lead[:, None]
-        nf = max(self.num_robots - 1, 1)
-        formation_err = np.sqrt(np.sum(np.where(followers, np.sum(shape_err**2, -1), 0.0), -1) / nf)
+        shape_x = err_x - err_x[self._env_index, lead][:, None]  # zero for the leader itself
+        shape_y = err_y - err_y[self._env_index, lead][:, None]
+        formation_err = np.sqrt(np.add.reduce(shape_x * shape_x + shape_y * shape_y, -1)
+                                / max(N - 1, 1))
         intrusion = np.maximum(self.gains.repulsion_range - sep, 0.0) ** 2
-        intrusion_per_robot = np.zeros((self.num_envs, self.num_robots))
-        np.add.at(intrusion_per_robot, (slice(None), i), intrusion)
-        np.add.at(intrusion_per_robot, (slice(None), j), intrusion)
-        zone = self.active_zone
-        task_led = (zone != zones.NO_ZONE) & self.capable[np.maximum(zone, 0), lead]
+        task_led = self._task_led[self.active_zone, lead]
         return dict(
             separations=sep,
-            min_separation=sep.min(-1) if sep.shape[-1] else np.full(self.num_envs, np.inf),
+            min_separation=sep.min(-1) if sep.shape[-1] else np.full(B, np.inf),
             body_gap=gap,
             collision=hit.any(-1),
             robot_collision=collided,
-            tracking_error=tracking,
+            tracking_error=_hypot(err_x, err_y),
             formation_error=formation_err,
-            intrusion=intrusion_per_robot,
+            intrusion=self._per_robot(intrusion),
             task_led=task_led,
-            path_complete=self.time >= self.episode_time - 1e-9,
+            path_complete=self.time >= self._path_end,
         )
+
+    def _per_robot(self, pair_values):
+        """Pair terms ``(B, pairs)`` summed onto both robots of each pair, ``(B, N)``: in pair
+        order, as ``np.add.at`` would, so each environment's sums do not depend on the batch."""
+        weights = np.concatenate([pair_values, pair_values], -1).ravel()
+        B, N = self.num_envs, self.num_robots
+        return np.bincount(self._pair_bins, weights, minlength=B * N).reshape(B, N)
 
     def rewards(self, m, action):
         """Per-robot reward ``(B, N)`` from measurements ``m`` and normalised actions."""
@@ -367,5 +486,5 @@ class Simulation:
                 - w.formation * (m["formation_error"] ** 2)[:, None]
                 - w.separation * m["intrusion"]
                 - w.collision * m["robot_collision"]
-                - w.effort * np.sum(action**2, -1)
+                - w.effort * np.add.reduce(action * action, -1)
                 + w.task * m["task_led"][:, None])

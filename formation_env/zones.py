@@ -17,7 +17,11 @@ SLOT_RULES = ("exchange", "min_travel")
 
 def formation_centre(points):
     """``p_center = (1/a) sum_{i=1}^{a} p_i`` (eq 27, erratum 11); ``points (..., N, 2)``."""
-    return points.mean(axis=-2)
+    n = points.shape[-2]
+    centre = np.empty(points.shape[:-2] + (2,))
+    centre[..., 0] = points[..., 0].sum(-1) / n  # per coordinate: faster than summing (N, 2)
+    centre[..., 1] = points[..., 1].sum(-1) / n
+    return centre
 
 
 def zone_of(points, rects, margin=0.0):
@@ -28,11 +32,25 @@ def zone_of(points, rects, margin=0.0):
     on each side: the hysteresis that keeps a re-formation, which moves the centre, from
     switching straight back (the paper has none; its default is 0).
     """
-    px, py = points[..., None, 0], points[..., None, 1]
-    x, y, w, h = rects.T
-    inside = ((px >= x + margin) & (px < x + w - margin)
-              & (py >= y + margin) & (py < y + h - margin))
-    return np.where(inside.any(-1), inside.argmax(-1), NO_ZONE)
+    return zone_index(points, *zone_bounds(rects, margin))
+
+
+def zone_bounds(rects, margin=0.0):
+    """Edges ``(x_low, y_low, x_high, y_high)`` of the zones ``rects`` shrunk by ``margin``, each
+    ``(Z, 1)``, to broadcast against a row of points."""
+    rects = np.asarray(rects, dtype=float).reshape(-1, 4)
+    x, y, w, h = (rects[:, k:k + 1] for k in range(4))
+    return x + margin, y + margin, x + w - margin, y + h - margin
+
+
+def zone_index(points, x_low, y_low, x_high, y_high):
+    """:func:`zone_of` given :func:`zone_bounds`: a point is in ``[low, high)`` on both axes.
+
+    Zones lead the ``(Z, points)`` comparisons, so each runs along all the points at once."""
+    flat = points.reshape(-1, 2)
+    x, y = flat[:, 0], flat[:, 1]
+    inside = (x >= x_low) & (x < x_high) & (y >= y_low) & (y < y_high)
+    return np.where(inside.any(0), inside.argmax(0), NO_ZONE).reshape(points.shape[:-1])
 
 
 def exchange_slots(slot_of_robot, old_leader, new_leader):

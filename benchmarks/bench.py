@@ -1,0 +1,479 @@
+"""Throughput of formation-env, side by side with MPE2 and VMAS measured in the same run.
+
+Run ``python -m benchmarks.bench`` (about two minutes) to print the figures and write
+``docs/performance.md``; ``--quick`` is a few-second smoke run for CI (it writes the page only
+with ``--out``).  ``--json PATH`` also dumps the raw figures.
+
+What is measured (every figure is the median of ``--repeats`` timed runs of ``--seconds`` each,
+after a warm-up; random actions are pre-sampled in blocks, as in ``benchmarks/peers.py``):
+
+* the PettingZoo ``ParallelEnv`` (paper scenario, N = 3): env-steps/s, dict actions in, resets
+  included (random torques end an episode by a collision every ~150 steps);
+* the raw batched env (:class:`formation_env.BatchedFormationEnv`, same-step autoreset) at
+  B = 1, 64, 1024, 8192 (N = 3): agent-steps/s (= env-steps/s x N) and the peak of traced
+  memory (``tracemalloc``) over a short separate run;
+* scaling with the number of robots, N = 3, 10, 30, 100 at B = 64, on a scenario made on the fly
+  (:func:`scaled_scenario`: a wedge on a straight 40 m path through three wide zones);
+* the peers, when installed (the ``bench`` extra): MPE2 ``simple_spread_v3`` (N = 3,
+  continuous, parallel env) and VMAS ``navigation`` with DiffDrive dynamics (N = 3, CPU,
+  1 torch thread), and our ratios to them.
+
+BLAS and torch are pinned to one thread (environment variables set before numpy is imported,
+and threadpoolctl when available), so the figures are single-core.  The machine is shared and
+noisy: compare medians and ratios from one run, not absolute numbers across runs.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+             "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy is imported anywhere in this process
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import formation_env  # noqa: E402
+from formation_env import formation  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "performance.md"
+COMMAND = "python -m benchmarks.bench"
+BATCH_SIZES = (1, 64, 1024, 8192)
+ROBOT_COUNTS = (3, 10, 30, 100)
+SCALING_ENVS = 64
+ACTION_BLOCK = 256  # steps of actions pre-sampled per numpy call (fewer for big batches)
+TARGETS = {"parallel_env": 10_000, "batched_B1024_N3": 5_000_000, "scaling_N100_B64": 1_000_000}
+
+
+def pin_threads():
+    """One BLAS thread (threadpoolctl if installed) and one torch thread, if torch is loaded."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        limits = None
+    else:
+        limits = threadpool_limits(1)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    return limits
+
+
+def scaled_scenario(n: int, shape: str = "wedge"):
+    """A valid scenario with ``n`` robots: the paper's robots' parameters, a ``shape`` formation
+    on a straight 40 m path at 0.5 m/s, and three zones wide enough for the formation whose
+    borders the formation's centre crosses at 10 m and 20 m (so leaders switch twice)."""
+    tasks = ("survey", "sampling", "manipulation")
+    offsets = formation.shape_offsets(shape, n)
+    centre = float(offsets[:, 0].mean())  # the centre's x when the leader is at the origin
+    wide = 10.0 * (1.0 + float(np.abs(offsets).max()))
+    robots = [dict(name=f"robot_{i}", skills=[tasks[i % 3]]) for i in range(n)]
+    edges = (centre - wide, centre + 10.0, centre + 20.0, centre + 40.0 + wide)
+    zones = [dict(name=name, x=edges[k], y=-wide, width=edges[k + 1] - edges[k],
+                  height=2 * wide, task=tasks[k], shape=shape)
+             for k, name in enumerate("ABC")]
+    return formation_env.load_scenario(
+        "paper", name=f"scaled_{shape}_{n}", robots=robots, zones=zones, initial_shape=shape,
+        path=dict(type="line", start=[0.0, 0.0], heading=0.0, speed=0.5, length=40.0))
+
+
+# --- timing ----------------------------------------------------------------------------------
+#
+# Every figure comes from a *runner*: a callable ``runner(seconds) -> rate`` built (and warmed up)
+# once.  The runners are timed round-robin, one run of each per round, so that a slow patch of a
+# shared machine hits every figure alike, and each figure is the median over the rounds.
+
+
+def _timed(step, seconds):
+    """Call ``step()`` for about ``seconds``; returns (calls, elapsed)."""
+    calls, t0 = 0, time.perf_counter()
+    end = t0 + seconds
+    while True:
+        step()
+        calls += 1
+        if time.perf_counter() >= end:
+            return calls, time.perf_counter() - t0
+
+
+def _runner(step, per_call, warmup):
+    _timed(step, warmup)
+
+    def runner(seconds):
+        calls, elapsed = _timed(step, seconds)
+        return per_call * calls / elapsed
+
+    return runner
+
+
+def parallel_env_runner(warmup, seed=0, stats=None):
+    """Env-steps/s of ``formation_env.parallel_env("paper")`` with random actions."""
+    env = formation_env.parallel_env("paper")
+    agents = env.possible_agents
+    n = len(agents)
+    rng = np.random.default_rng(seed)
+    block = rng.uniform(-1.0, 1.0, (ACTION_BLOCK, n, 2)).astype(np.float32)
+    env.reset(seed=seed)
+    state = {"i": 0} if stats is None else stats
+    state.update(i=0, episodes=0, steps=0)
+
+    def step():
+        i = state["i"]
+        if i == ACTION_BLOCK:
+            block[...] = rng.uniform(-1.0, 1.0, block.shape)
+            i = 0
+        row = block[i]
+        state["i"] = i + 1
+        env.step({agents[j]: row[j] for j in range(n)})
+        state["steps"] += 1
+        if not env.agents:
+            env.reset()
+            state["episodes"] += 1
+
+    return _runner(step, 1, warmup)
+
+
+def batched_runner(scenario, num_envs, warmup, seed=0, stats=None):
+    """Agent-steps/s of ``BatchedFormationEnv`` with random actions, autoreset included."""
+    venv = formation_env.BatchedFormationEnv(scenario, num_envs)
+    B, N = venv.num_envs, venv.num_robots
+    rng = np.random.default_rng(seed)
+    block_len = max(1, min(ACTION_BLOCK, (1 << 21) // (B * N * 2)))
+    block = rng.uniform(-1.0, 1.0, (block_len, B, N, 2)).astype(np.float32)
+    venv.reset(seed=seed)
+    state = {} if stats is None else stats
+    state.update(i=0, ends=0, steps=0, num_envs=B, num_robots=N, obs_dim=venv.obs_dim)
+
+    def step():
+        i = state["i"]
+        if i == block_len:
+            block[...] = rng.uniform(-1.0, 1.0, block.shape)
+            i = 0
+        state["i"] = i + 1
+        _, _, term, trunc, _ = venv.step(block[i])
+        state["ends"] += int(np.count_nonzero(term | trunc))
+        state["steps"] += B
+
+    return _runner(step, B * N, warmup)
+
+
+def batched_peak_memory(scenario, num_envs, steps=20, seed=0):
+    """Peak traced memory [bytes] over ``steps`` batched steps (env construction included)."""
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    base = tracemalloc.get_traced_memory()[0]
+    venv = formation_env.BatchedFormationEnv(scenario, num_envs)
+    venv.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        venv.step(rng.uniform(-1.0, 1.0, (venv.num_envs, venv.num_robots, 2)))
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    return peak
+
+
+def peer_runners(which=("mpe2", "vmas")):
+    """Runners for MPE2 and VMAS from ``benchmarks.peers`` (each call warms up by itself)."""
+    from benchmarks import peers
+
+    available = peers.available()
+    out = {}
+    if "mpe2" in which and available["mpe2"]:
+        out["mpe2_parallel_env_steps"] = peers.mpe2_parallel_env_steps_per_s
+    if "vmas" in which and available["vmas"]:
+        for b in (1, 64, 1024):
+            out[f"vmas_B{b}_agent_steps"] = (
+                lambda seconds, b=b: peers.vmas_agent_steps_per_s(b, seconds))
+    return available, out
+
+
+# --- the whole run ---------------------------------------------------------------------------
+
+
+def run(quick=False, seconds=None, repeats=None, peers=None, batch_sizes=BATCH_SIZES,
+        robot_counts=ROBOT_COUNTS):
+    seconds = (0.05 if quick else 1.0) if seconds is None else seconds
+    repeats = (1 if quick else 5) if repeats is None else repeats
+    warmup = min(0.25, seconds)
+    peers = (not quick) if peers is None else peers
+    limits = pin_threads()
+    res = dict(quick=quick, seconds=seconds, repeats=repeats, machine=machine(),
+               threadpoolctl=limits is not None)
+    runners, stats, memory = {}, {}, {}
+    stats["parallel_env"] = {}
+    runners["parallel_env"] = parallel_env_runner(warmup, stats=stats["parallel_env"])
+    for b in batch_sizes:
+        if quick and b > 1024:
+            continue
+        key = f"batched/{b}"
+        stats[key] = {}
+        runners[key] = batched_runner("paper", b, warmup, stats=stats[key])
+        memory[key] = ("paper", b, 3 if quick else 20)
+    for n in robot_counts:
+        if quick and n > 30:
+            continue
+        key = f"scaling/{n}"
+        scenario = "paper" if n == 3 else scaled_scenario(n)
+        stats[key] = {}
+        runners[key] = batched_runner(scenario, SCALING_ENVS, warmup, stats=stats[key])
+        memory[key] = (scenario, SCALING_ENVS, 3 if quick else 10)
+    available = {}
+    if peers:
+        available, extra = peer_runners()
+        pin_threads()  # torch is loaded now
+        runners.update(extra)
+    runs = {key: [] for key in runners}
+    for _ in range(repeats):  # round-robin: one run of every figure per round
+        for key, runner in runners.items():
+            runs[key].append(runner(seconds if key in stats else max(seconds, 0.5)))
+
+    def figure(key):
+        fig = dict(rate=statistics.median(runs[key]), runs=runs[key])
+        st = stats.get(key, {})
+        if "episodes" in st:
+            fig["episode_steps"] = st["steps"] / max(st["episodes"], 1)
+        if "ends" in st:
+            fig.update(episode_steps=st["steps"] / max(st["ends"], 1),
+                       num_envs=st["num_envs"], num_robots=st["num_robots"],
+                       obs_dim=st["obs_dim"])
+        if key in memory:
+            fig["peak_memory_bytes"] = batched_peak_memory(*memory[key])
+        return fig
+
+    res["parallel_env"] = figure("parallel_env")
+    res["batched"] = {k.split("/")[1]: figure(k) for k in runs if k.startswith("batched/")}
+    res["scaling"] = {k.split("/")[1]: figure(k) for k in runs if k.startswith("scaling/")}
+    res["peers"] = {"available": available}
+    res["peers"].update({k: figure(k) for k in runs if k.startswith(("mpe2", "vmas"))})
+    res["ratios"] = ratios(res)
+    return res
+
+
+def ratios(res):
+    out = {}
+    p = res.get("peers", {})
+    ours_pe = res["parallel_env"]["rate"]
+    if "mpe2_parallel_env_steps" in p:
+        out["parallel_env / MPE2 simple_spread parallel env"] = (
+            ours_pe / p["mpe2_parallel_env_steps"]["rate"])
+    if "vmas_B1_agent_steps" in p:
+        out["parallel_env / VMAS navigation (1 env)"] = (
+            ours_pe / (p["vmas_B1_agent_steps"]["rate"] / 3))
+    for b in ("1", "64", "1024"):
+        if f"vmas_B{b}_agent_steps" in p and b in res["batched"]:
+            out[f"batched B={b} / VMAS B={b} (agent-steps)"] = (
+                res["batched"][b]["rate"] / p[f"vmas_B{b}_agent_steps"]["rate"])
+    return out
+
+
+def machine():
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        cpu = platform.processor() or "unknown"
+    return dict(cpu=cpu, cores=os.cpu_count(), python=platform.python_version(),
+                numpy=np.__version__, platform=platform.platform(),
+                formation_env=formation_env.__version__, load_average=_load(),
+                numpy_call_ns=numpy_call_ns())
+
+
+def _load():
+    try:
+        return list(os.getloadavg())
+    except OSError:  # not available on this platform
+        return None
+
+
+def numpy_call_ns(repeats=5, number=20000):
+    """The time of one tiny numpy call (a 3-element multiply), best of ``repeats``: the unit
+    that small-batch throughput is made of, and a gauge of how busy the machine is."""
+    a, b = np.ones(3), np.ones(3)
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            np.multiply(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return best / number * 1e9
+
+
+# --- report ----------------------------------------------------------------------------------
+
+
+def _fmt_load(load):
+    if load is None:
+        return "n/a"
+    return ", ".join(f"{x:.1f}" for x in load) + f" ({os.cpu_count()} cores)"
+
+
+def _fmt(x):
+    return f"{x:,.0f}"
+
+
+def _mib(x):
+    return f"{x / 2**20:,.1f}"
+
+
+def report(res) -> str:
+    m = res["machine"]
+    lines = ["# Performance", "",
+             "Throughput of formation-env on one core, side by side with MPE2 and VMAS measured "
+             "in the same run.", "",
+             f"Regenerate with `{COMMAND}` (from the repository root, with the `bench` extra "
+             "for the peers); this page was written by that command.", "",
+             "## Machine", "",
+             f"- CPU: {m['cpu']} ({m['cores']} logical cores; BLAS and torch pinned to 1 thread)",
+             f"- Python {m['python']}, numpy {m['numpy']}, formation-env {m['formation_env']}",
+             f"- {m['platform']}",
+             f"- medians of {res['repeats']} runs of {res['seconds']:g} s each, timed round-robin"
+             + (" (--quick)" if res["quick"] else ""),
+             f"- load average at the start: {_fmt_load(m['load_average'])}; one tiny numpy call "
+             f"(3-element multiply): {m['numpy_call_ns']:.0f} ns", "",
+             "The machine is shared and noisy (other jobs ran during this measurement): compare "
+             "the ratios measured in one run rather than absolute figures across runs.", "",
+             "## Our envs", "",
+             "| what | figure | target |", "|---|---|---|"]
+    pe = res["parallel_env"]
+    lines.append(f"| ParallelEnv, paper scenario (N = 3), random actions, resets included "
+                 f"| {_fmt(pe['rate'])} env-steps/s | {_fmt(TARGETS['parallel_env'])} |")
+    b1024 = res["batched"].get("1024")
+    if b1024:
+        lines.append(f"| BatchedFormationEnv, B = 1024, N = 3 | {_fmt(b1024['rate'])} "
+                     f"agent-steps/s | {_fmt(TARGETS['batched_B1024_N3'])} |")
+    s100 = res["scaling"].get("100")
+    if s100:
+        lines.append(f"| BatchedFormationEnv, B = 64, N = 100 | {_fmt(s100['rate'])} "
+                     f"agent-steps/s | {_fmt(TARGETS['scaling_N100_B64'])} |")
+    lines += ["", f"Random-action episodes of the ParallelEnv last {pe['episode_steps']:.0f} "
+              "steps on average (a collision ends them).", "",
+              "### Batched env, N = 3 (paper scenario)", "",
+              "| B | agent-steps/s | env-steps/s | peak traced memory [MiB] |", "|---|---|---|---|"]
+    for b, fig in res["batched"].items():
+        lines.append(f"| {b} | {_fmt(fig['rate'])} | {_fmt(fig['rate'] / 3)} | "
+                     f"{_mib(fig['peak_memory_bytes'])} |")
+    lines += ["", f"### Scaling with the number of robots, B = {SCALING_ENVS}", "",
+              "Scenarios from `benchmarks.bench.scaled_scenario(N)` (a wedge; N = 3 is the paper "
+              "scenario).  The observation grows as 4 (N - 1), so the work per step grows as "
+              "N^2.", "",
+              "| N | obs dim | agent-steps/s | env-steps/s | peak traced memory [MiB] |",
+              "|---|---|---|---|---|"]
+    for n, fig in res["scaling"].items():
+        lines.append(f"| {n} | {fig['obs_dim']} | {_fmt(fig['rate'])} | "
+                     f"{_fmt(fig['rate'] / int(n))} | {_mib(fig['peak_memory_bytes'])} |")
+    p = res["peers"]
+    lines += ["", "## Peers, same run", ""]
+    if len(p) <= 1:
+        lines.append("Not measured (not installed, or `--quick`).")
+    else:
+        lines += ["| peer | figure |", "|---|---|"]
+        if "mpe2_parallel_env_steps" in p:
+            lines.append(f"| MPE2 `simple_spread_v3`, N = 3, continuous, parallel env | "
+                         f"{_fmt(p['mpe2_parallel_env_steps']['rate'])} env-steps/s |")
+        for b in (1, 64, 1024):
+            key = f"vmas_B{b}_agent_steps"
+            if key in p:
+                lines.append(f"| VMAS `navigation` DiffDrive, N = 3, {b} env(s), CPU | "
+                             f"{_fmt(p[key]['rate'])} agent-steps/s "
+                             f"({_fmt(p[key]['rate'] / 3)} env-steps/s) |")
+        lines += ["", "### Ratios (ours / peer)", "", "| ratio | value |", "|---|---|"]
+        for k, v in res["ratios"].items():
+            lines.append(f"| {k} | {v:.2f} |")
+    lines += ["", NOTES]
+    return "\n".join(lines) + "\n"
+
+
+NOTES = """## Where the time goes, and what was done
+
+Profiled with cProfile and line_profiler.  A step is RK4 (four derivative evaluations), the
+references, the observations, the measurements (pairwise distances, collisions, formation
+error), the rewards and the autoresets, all numpy over `(B, N, ...)` arrays.  Before this work,
+measured on this machine the same way (and also under load), the ParallelEnv ran ~360
+env-steps/s, the simulation at B = 1024 ~0.33 M agent-steps/s and at N = 100, B = 64 ~0.05 M.
+
+- **Small batches (the ParallelEnv, B = 1)** are bound by numpy's per-call overhead (~0.3 us per
+  ufunc on 3-element arrays), not by arithmetic: a step is still ~200 numpy calls, plus the
+  dicts of the PettingZoo API.  The work was to cut calls: one `Simulation.snapshot()` per step
+  shared by the observations and the measurements (the references were computed twice and the
+  robots' cos/sin four times per step); the leader path's frame tabulated over step indices
+  (time is `steps * dt`), one indexing per step; structural zeros skipped (`LinePath.straight`,
+  and fixed slots when `reform_time = 0`: no slot-curve rates); RK4 in component-major rows that
+  re-evaluates only `(theta, v, omega)` at the stages, with `Bbar tau` and a state-independent
+  acceleration computed once per step; sin/cos of the heading error from the angle-difference
+  identities and the reference heading as `c1 / |c1|` instead of `cos(arctan2(...))`; ufunc
+  clipping; zone bounds, the start formation and pose, the per-zone observation flags and the
+  plant's friction/Coriolis flags computed once; the reset draws vectorised.
+- **Large batches (B >= 1024)**: numpy is slow on arrays whose innermost axis is tiny (an
+  `(B, N, 2)` operation runs ~8x slower than two `(B, N)` ones here), so the measurements, the
+  observation columns, the zone tests (zones leading) and the formation centre work per
+  coordinate; per-robot sums of pair terms use `np.bincount` in `np.add.at`'s order (so an
+  environment's numbers never depend on the rest of the batch).  What remains is float64
+  `sin`/`cos` (libm, ~9 ns per element, ten per robot and step), the neighbour block of the
+  observation, and the autoresets (an episode's first observation is reused when the reset state
+  is the scenario's, checked exactly).
+- **Many robots (N = 100)**: the observation holds 4 (N - 1) neighbour values per robot (411
+  floats), so a step of B = 64 writes ~2.6 M float64 values through small-inner-axis gathers and
+  rotations, and the measurements handle 4950 pairs per environment: memory-bound, and far from
+  the 1 M agent-steps/s target.
+
+Results are unchanged to round-off: over 700-step runs (reference controller plus noise, and
+random torques) of every built-in scenario, of every path type, of blended re-formations and of
+the nearest-capable / min-travel rules, the largest differences are 4e-12 N m in torques, 3e-13
+m in states and 2e-14 relative everywhere; the states of random-torque runs of the paper scenario
+are bit for bit what they were.  A batch equals separate runs bit for bit, and the batched env
+equals B ParallelEnvs bit for bit (`tests/test_vector.py`).
+
+A compiled kernel (numba) would remove the per-call overhead and fuse the passes, but it would
+be a second implementation of every equation, so it is not used: the numpy code is the only one.
+"""
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="few-second smoke run (CI)")
+    p.add_argument("--seconds", type=float, default=None, help="length of one timed run")
+    p.add_argument("--repeats", type=int, default=None, help="timed runs per figure (median)")
+    p.add_argument("--peers", action=argparse.BooleanOptionalAction, default=None,
+                   help="measure MPE2 and VMAS (default: yes, except with --quick)")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"write the report here (default: {DOC.relative_to(ROOT)}, "
+                        "none with --quick)")
+    p.add_argument("--json", type=Path, default=None, help="also dump the raw figures here")
+    args = p.parse_args(argv)
+    res = run(quick=args.quick, seconds=args.seconds, repeats=args.repeats, peers=args.peers)
+    text = report(res)
+    print(text)
+    out = args.out if args.out is not None else (None if args.quick else DOC)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+    if args.json is not None:
+        args.json.write_text(json.dumps(res, indent=1, default=float))
+    bad = [k for k, v in _figures(res) if not (math.isfinite(v) and v > 0)]
+    if bad:
+        raise SystemExit(f"non-positive or non-finite figures: {bad}")
+    return res
+
+
+def _figures(res):
+    yield "parallel_env", res["parallel_env"]["rate"]
+    for group in ("batched", "scaling"):
+        for k, fig in res[group].items():
+            yield f"{group}[{k}]", fig["rate"]
+            yield f"{group}[{k}].memory", fig["peak_memory_bytes"]
+
+
+if __name__ == "__main__":
+    main()

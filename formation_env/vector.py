@@ -1,0 +1,387 @@
+"""Batched formation envs for training: ``B`` environments of ``N`` robots as one array program.
+
+Two views of :class:`formation_env.sim.Simulation` with ``B > 1``; like ``env.py`` they only
+translate, and every number (observations, rewards, episode ends) comes from the same ``sim.py``
+calls (``snapshot``, ``observations``, ``measurements``, ``rewards``, ``episode_end``), so for the
+same seeds they give, bit for bit, what ``B`` separate ``formation_env.parallel_env`` give.
+
+.. code-block:: python
+
+    import formation_env
+
+    venv = formation_env.BatchedFormationEnv("paper", num_envs=1024)
+    obs, infos = venv.reset(seed=0)                      # (B, N, obs_dim) float32
+    obs, rewards, terminated, truncated, infos = venv.step(actions)   # actions (B, N, 2)
+
+    sb3_env = formation_env.make_sb3_vec_env("paper", num_envs=64, seed=0)   # B * N slots
+    model = stable_baselines3.PPO("MlpPolicy", VecNormalize(VecMonitor(sb3_env)), seed=0)
+
+Raw batched API: :class:`BatchedFormationEnv`
+---------------------------------------------
+* ``reset(seed=None, options=None) -> obs, infos``.  Environment ``b`` is reset with seed
+  ``seed + b`` (so it equals ``parallel_env(...).reset(seed=seed + b)``); ``seed=None`` keeps
+  each environment's generator (seeded from OS entropy the first time).  ``options`` may hold
+  ``"poses"``, ``(B, N, 3)`` start poses at rest.
+* ``step(actions) -> obs, rewards, terminated, truncated, infos`` with ``actions (B, N, 2)``
+  normalised wheel torques ``(right, left)`` in ``[-1, 1]`` (clipped; NaN, inf or a wrong shape
+  raise ``ValueError``); ``obs (B, N, obs_dim)`` float32 (the layout and bounds of ``env.py``),
+  ``rewards (B, N)`` float64, ``terminated``, ``truncated (B,)`` bool, with the semantics of
+  ``env.py`` (termination at the path end or on a body collision if the scenario says so,
+  truncation after ``max_cycles`` steps; at most one of them).
+* Autoreset, *same-step* (the convention of stable-baselines3 and of Gymnasium 1.x's
+  ``AutoresetMode.SAME_STEP``): an environment whose episode ended in this step is reset at once
+  (with its generator, no new seed), and ``obs[b]`` is the first observation of its next
+  episode.  ``infos["final_obs"] (B, N, obs_dim)`` holds every environment's observation
+  *before* any reset, and ``infos["_final_obs"] (B,)`` marks the environments that were reset
+  (``= terminated | truncated``).  Every other entry of ``infos`` describes the step just taken,
+  before any reset (so it is the "final info" of the ended episodes): ``pose (B, N, 3)``,
+  ``velocity (B, N, 2)``, ``zone``, ``active_zone``, ``leader (B,)`` indices (``-1``: no zone;
+  names in ``zone_names``, robots ``robot_<i>``), ``min_separation``, ``collision``,
+  ``formation_error``, ``task_led (B,)``, ``tracking_error (B, N)``, ``episode_step (B,)`` and
+  ``switch_events``, a list of the step's leader switches (dicts with ``env``, ``time``,
+  ``step``, ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader``).
+* ``action_fn(obs, actions) -> actions``: an optional hook applied to the actions before they
+  are clipped and stepped, given the observations ``(B, N, obs_dim)`` the actions were chosen
+  from, e.g. a residual on the paper's controller::
+
+      ref = formation_env.ReferencePolicy("paper")
+      env = BatchedFormationEnv("paper", 64, action_fn=lambda obs, a: ref.act(obs) + 0.3 * a)
+
+  With ``residual = 0`` this reproduces :class:`formation_env.ReferencePolicy` exactly.
+
+SB3 VecEnv: :class:`FormationVecEnv`, :func:`make_sb3_vec_env`
+--------------------------------------------------------------
+One slot per (environment, robot), slot ``b * N + i``, for parameter sharing: every robot is an
+SB3 "environment" with the per-robot observation space ``Box(-bound, bound, (obs_dim,))`` and
+action space ``Box(-1, 1, (2,))``.  Written for stable-baselines3 2.x (SuperSuit's
+``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1`` break with SB3 2.9, see
+``docs/design.md``): ``seed``, ``reset``, ``step_async``/``step_wait``, ``get_attr``,
+``set_attr``, ``env_method``, ``env_is_wrapped``, ``close``.  When an environment's episode
+ends, each of its ``N`` slots is done, with ``infos[slot]["terminal_observation"]`` (the
+observation before the autoreset) and ``infos[slot]["TimeLimit.truncated"]`` (``True`` for a
+``max_cycles`` end, so value bootstrapping treats it as a time limit, not a real end); other
+slots' infos are empty dicts (per-slot dicts of figures would cost more than the step).  Works
+under ``VecMonitor`` and ``VecNormalize`` and with ``PPO(seed=...)``: ``seed(s)`` makes the next
+``reset()`` use seeds ``s + b``, exactly like ``BatchedFormationEnv.reset(seed=s)``.
+Attributes (``get_attr``/``set_attr``/``env_method``) are those of the one underlying
+``BatchedFormationEnv``, shared by all slots.
+
+Arguments
+---------
+``BatchedFormationEnv(scenario="paper", num_envs=8, max_cycles=None, action_fn=None,
+**overrides)``, ``FormationVecEnv(...)`` (the same plus ``seed=None``) and
+``make_sb3_vec_env(scenario="paper", num_envs=8, seed=0, max_cycles=None, action_fn=None,
+**overrides)``: ``scenario`` a built-in name, a TOML/YAML path or a :class:`Scenario`;
+``num_envs`` the number ``B`` of environments (the SB3 env has ``B * N`` slots); ``max_cycles``
+steps before truncation (``None``: ``scenario.max_steps``); ``**overrides`` scenario keys, as in
+:func:`formation_env.load_scenario`.
+
+Version history
+---------------
+* v0: initial release.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import numpy as np
+from gymnasium import spaces
+
+from formation_env import sim as simulation
+from formation_env.scenario import Scenario, load_scenario
+
+ActionFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class BatchedFormationEnv:
+    """``num_envs`` formation environments stepped together (see the module docstring)."""
+
+    metadata = {"render_modes": [], "autoreset_mode": "same-step"}
+    render_mode = None
+
+    def __init__(self, scenario: str | Scenario = "paper", num_envs: int = 8,
+                 max_cycles: int | None = None, action_fn: ActionFn | None = None,
+                 **overrides):
+        if (isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer))
+                or num_envs < 1):
+            raise ValueError(f"num_envs: expected a positive integer, got {num_envs!r}")
+        if max_cycles is not None and (isinstance(max_cycles, bool)
+                                       or not isinstance(max_cycles, (int, np.integer))
+                                       or max_cycles < 1):
+            raise ValueError(f"max_cycles: expected None or a positive integer, "
+                             f"got {max_cycles!r}")
+        if action_fn is not None and not callable(action_fn):
+            raise ValueError(f"action_fn: expected None or a callable (obs, actions) -> actions, "
+                             f"got {type(action_fn).__name__}")
+        self.scenario = load_scenario(scenario, **overrides)
+        self.sim = simulation.Simulation(self.scenario, int(num_envs))
+        self.num_envs, self.num_robots = self.sim.num_envs, self.sim.num_robots
+        self.max_cycles = self.scenario.max_steps if max_cycles is None else int(max_cycles)
+        self.action_fn = action_fn
+        self.dt, self.torque_limit = self.scenario.dt, self.scenario.model.torque_limit
+        self.obs_dim = self.sim.obs_size
+        self.agents = [f"robot_{i}" for i in range(self.num_robots)]
+        self.zone_names = [z.name for z in self.scenario.zones]
+        high = self.sim.observation_high
+        self.single_observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        B, N = self.num_envs, self.num_robots
+        self.observation_space = spaces.Box(np.broadcast_to(-high, (B, N, self.obs_dim)),
+                                            np.broadcast_to(high, (B, N, self.obs_dim)),
+                                            dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (B, N, 2), dtype=np.float32)
+        self._obs = None  # the observations the next actions are chosen from
+        self._start = None  # (reset state, its first observation), see _first_observations
+
+    # --- reset and step --------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, options: Mapping | None = None):
+        """Reset every environment; env ``b`` gets seed ``seed + b`` (``None``: keep generators)."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
+                                 or seed < 0):
+            raise ValueError(f"seed: expected None or a non-negative integer, got {seed!r}")
+        poses = self._poses(options)
+        seeds = None if seed is None else [int(seed) + b for b in range(self.num_envs)]
+        self.sim.reset(seeds=seeds, poses=poses)
+        snap = self.sim.snapshot()
+        m = self.sim.measurements(snap)
+        self._obs = self.sim.observations(snap)
+        return self._obs, self._infos(m, [])
+
+    def step(self, actions):
+        """One step of every environment, with same-step autoreset (see the module docstring)."""
+        if self._obs is None:
+            raise ValueError("step: call reset() before the first step()")
+        action = self._check_actions(actions)
+        if self.action_fn is not None:
+            action = self._check_actions(self.action_fn(self._obs, action), "action_fn(obs, a)")
+        np.minimum(action, 1.0, out=action)  # clip into [-1, 1]
+        np.maximum(action, -1.0, out=action)
+        sim = self.sim
+        events = sim.step(action * self.torque_limit)
+        snap = sim.snapshot()
+        m = sim.measurements(snap)
+        rewards = sim.rewards(m, action)
+        terminated, truncated = sim.episode_end(m, self.max_cycles)
+        obs = sim.observations(snap)
+        infos = self._infos(m, events)
+        done = terminated | truncated
+        infos["final_obs"], infos["_final_obs"] = obs, done
+        if done.any():
+            ids = np.flatnonzero(done)
+            sim.reset(env_ids=ids)
+            obs = obs.copy()
+            obs[ids] = self._first_observations(ids)
+        self._obs = obs
+        return obs, rewards, terminated, truncated, infos
+
+    def _first_observations(self, ids):
+        """Observations of the environments ``ids`` just reset.  An episode that starts from the
+        scenario's start state always has the same first observation, so that one is computed
+        once and reused for every environment whose reset state matches it exactly (the match is
+        checked, so a reset that starts elsewhere is computed)."""
+        sim = self.sim
+        fields = ("state", "leader", "active_zone", "slots", "offset_start", "offset_target")
+        if self._start is not None:
+            same = np.ones(len(ids), dtype=bool)
+            for name, value in zip(fields, self._start[0], strict=True):
+                rows = getattr(sim, name)[ids]
+                same &= (rows == value).reshape(len(ids), -1).all(-1)
+            if same.all():
+                return self._start[1]
+        obs = sim.observations(sim.snapshot(ids))
+        b = ids[0]
+        self._start = (tuple(getattr(sim, name)[b].copy() for name in fields), obs[0])
+        return obs
+
+    def close(self):
+        pass
+
+    # --- helpers ---------------------------------------------------------------------------------
+
+    def _check_actions(self, actions, name="actions"):
+        """``(B, N, 2)`` float64 array (a copy), or ValueError."""
+        shape = (self.num_envs, self.num_robots, 2)
+        try:
+            arr = np.array(actions, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}: expected numbers of shape {shape}, got "
+                             f"{type(actions).__name__}") from None
+        if arr.shape != shape:
+            if arr.size == np.prod(shape) and arr.ndim in (2, 3):  # e.g. (B * N, 2) slot rows
+                arr = arr.reshape(shape)
+            else:
+                raise ValueError(f"{name}: expected shape {shape} (envs, robots, (right, left)), "
+                                 f"got shape {arr.shape}")
+        if not np.isfinite(arr.sum()):  # one reduction catches any NaN or inf
+            b, i = np.argwhere(~np.isfinite(arr).all(-1))[0]
+            raise ValueError(f"{name}[{b}, {i}] (env {b}, robot_{i}): expected finite numbers, "
+                             f"got {arr[b, i].tolist()}")
+        return arr
+
+    def _poses(self, options):
+        if options is None:
+            return None
+        if not isinstance(options, Mapping):
+            raise ValueError(f"options: expected a dict with key 'poses', "
+                             f"got {type(options).__name__}")
+        unknown = sorted(str(k) for k in options if k != "poses")
+        if unknown:
+            raise ValueError(f"options: unknown key {unknown[0]!r} (allowed: ['poses'])")
+        if options.get("poses") is None:
+            return None
+        shape = (self.num_envs, self.num_robots, 3)
+        poses = np.asarray(options["poses"], dtype=float)
+        if poses.shape == shape[1:]:
+            poses = np.broadcast_to(poses, shape)
+        if poses.shape != shape or not np.isfinite(poses).all():
+            raise ValueError(f"options['poses']: expected finite numbers of shape {shape} or "
+                             f"{shape[1:]}, got shape {poses.shape}")
+        return poses
+
+    def _infos(self, m, events):
+        sim = self.sim
+        return dict(
+            pose=sim.state[..., :3].copy(),
+            velocity=sim.state[..., 3:].copy(),
+            zone=sim.current_zone.copy(),
+            active_zone=sim.active_zone.copy(),
+            leader=sim.leader.copy(),
+            min_separation=m["min_separation"],
+            collision=m["collision"],
+            formation_error=m["formation_error"],
+            task_led=m["task_led"],
+            tracking_error=m["tracking_error"],
+            episode_step=sim.steps.copy(),
+            switch_events=events,
+        )
+
+
+def _vec_env_class():
+    """Build the SB3 class on first use: stable-baselines3 is optional (the ``train`` extra)."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    class FormationVecEnv(VecEnv):
+        """SB3 ``VecEnv`` with one slot per (environment, robot) (see the module docstring)."""
+
+        def __init__(self, scenario="paper", num_envs=8, seed=None, max_cycles=None,
+                     action_fn=None, **overrides):
+            self.batched = BatchedFormationEnv(scenario, num_envs, max_cycles, action_fn,
+                                               **overrides)
+            b = self.batched
+            self.scenario, self.sim = b.scenario, b.sim
+            self.num_robots, self.obs_dim = b.num_robots, b.obs_dim
+            self._actions = None
+            self._next_seed = None
+            super().__init__(b.num_envs * b.num_robots, b.single_observation_space,
+                             b.single_action_space)
+            if seed is not None:
+                self.seed(seed)
+
+        # --- VecEnv API ------------------------------------------------------------------------
+
+        def seed(self, seed=None):
+            """The next ``reset()`` seeds environment ``b`` with ``seed + b`` (all of its slots);
+            ``None`` draws a seed, as SB3's ``VecEnv.seed`` does.  Returns each slot's env seed."""
+            if seed is None:
+                # the global generator, as SB3 does, so that set_random_seed() fixes it too
+                seed = int(np.random.randint(0, 2**31 - 1))  # noqa: NPY002
+            self._next_seed = int(seed)
+            n = self.num_robots
+            self._seeds = [self._next_seed + slot // n for slot in range(self.num_envs)]
+            return list(self._seeds)
+
+        def reset(self):
+            options = self._options[0] or None
+            obs, _ = self.batched.reset(seed=self._next_seed, options=options)
+            self._next_seed = None
+            self._reset_seeds()
+            self._reset_options()
+            self.reset_infos = [{} for _ in range(self.num_envs)]
+            return obs.reshape(self.num_envs, self.obs_dim)
+
+        def step_async(self, actions):
+            self._actions = actions
+
+        def step_wait(self):
+            if self._actions is None:
+                raise ValueError("step_wait: call step_async(actions) first")
+            actions, self._actions = self._actions, None
+            obs, rewards, terminated, truncated, infos = self.batched.step(
+                np.asarray(actions).reshape(self.batched.num_envs, self.num_robots, 2))
+            n = self.num_robots
+            done = terminated | truncated
+            slot_infos = [{} for _ in range(self.num_envs)]
+            final = infos["final_obs"]
+            for b in np.flatnonzero(done):
+                time_limit = bool(truncated[b])
+                for i in range(n):
+                    slot_infos[b * n + i] = {"terminal_observation": final[b, i].copy(),
+                                             "TimeLimit.truncated": time_limit}
+            return (obs.reshape(self.num_envs, self.obs_dim),
+                    rewards.reshape(-1).astype(np.float32), np.repeat(done, n), slot_infos)
+
+        def close(self):
+            self.batched.close()
+
+        def get_attr(self, attr_name, indices=None):
+            target = self._target(attr_name)
+            return [getattr(target, attr_name) for _ in self._get_indices(indices)]
+
+        def set_attr(self, attr_name, value, indices=None):
+            """Sets the attribute of the one underlying batched env (shared by every slot)."""
+            list(self._get_indices(indices))  # validates the indices
+            setattr(self._target(attr_name, missing_ok=True), attr_name, value)
+
+        def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+            """Calls the method of the underlying batched env once per requested slot."""
+            method = getattr(self._target(method_name), method_name)
+            return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False for _ in self._get_indices(indices)]
+
+        def get_images(self):
+            raise NotImplementedError("FormationVecEnv does not render; use "
+                                      "formation_env.parallel_env(render_mode='rgb_array')")
+
+        # --- helpers ---------------------------------------------------------------------------
+
+        def _target(self, name, missing_ok=False):
+            if missing_ok or hasattr(self.batched, name):
+                return self.batched
+            raise AttributeError(f"FormationVecEnv: the batched env has no attribute {name!r}")
+
+        def _get_indices(self, indices):
+            out = list(super()._get_indices(indices))
+            bad = [i for i in out if not 0 <= i < self.num_envs]
+            if bad:
+                raise IndexError(f"indices: slot {bad[0]} out of range 0..{self.num_envs - 1}")
+            return out
+
+    FormationVecEnv.__qualname__ = "FormationVecEnv"  # pickle finds it as a module attribute
+    FormationVecEnv.__module__ = __name__
+    return FormationVecEnv
+
+
+_VEC_ENV_CLASS = None
+
+
+def __getattr__(name):  # FormationVecEnv is built on first use, so SB3 stays optional
+    global _VEC_ENV_CLASS
+    if name == "FormationVecEnv":
+        if _VEC_ENV_CLASS is None:
+            _VEC_ENV_CLASS = _vec_env_class()
+        return _VEC_ENV_CLASS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def make_sb3_vec_env(scenario="paper", num_envs: int = 8, seed: int | None = 0,
+                     max_cycles: int | None = None, action_fn: ActionFn | None = None,
+                     **overrides):
+    """An SB3 ``VecEnv`` of ``num_envs * N`` robot slots (see the module docstring); the first
+    ``reset()`` seeds environment ``b`` with ``seed + b`` (``seed=None``: unseeded)."""
+    cls = __getattr__("FormationVecEnv")
+    return cls(scenario, num_envs, seed=seed, max_cycles=max_cycles, action_fn=action_fn,
+               **overrides)

@@ -1,0 +1,41 @@
+"""Wrappers that make the formation env a benchmark for learned policies.
+
+* :class:`ResidualWrapper` (``residual.py``): residual actions on the paper's controller, for a
+  PettingZoo ``ParallelEnv`` or an SB3 ``VecEnv`` of robot slots (``vec.py``).
+* :class:`LeaderSelectWrapper` (``leader.py``): the coordinator choosing each zone's leader, a
+  single-agent Gymnasium env with ``action_masks()``.
+* :class:`CentralizedWrapper` (``centralized.py``): all agents as one Gymnasium env.
+
+Gymnasium ids (registered on ``import formation_env``; entry points are strings, so nothing is
+built until ``gymnasium.make``): ``formation_env/LeaderSelect-v0`` (six_robots),
+``formation_env/Centralized-v0`` (paper) and ``formation_env/CentralizedResidual-v0``
+(paper_disturbed).  Keyword arguments of ``gymnasium.make`` go to the wrapper.
+"""
+
+from formation_env.wrappers.centralized import CentralizedWrapper
+from formation_env.wrappers.leader import LeaderSelectWrapper
+from formation_env.wrappers.residual import FEATURES, ResidualParallelEnv, ResidualWrapper
+
+GYM_ENVS = {
+    "formation_env/LeaderSelect-v0": ("formation_env.wrappers.leader:LeaderSelectWrapper",
+                                      {"env": "six_robots"}),
+    "formation_env/Centralized-v0": ("formation_env.wrappers.centralized:CentralizedWrapper",
+                                     {"env": "paper"}),
+    "formation_env/CentralizedResidual-v0": (
+        "formation_env.wrappers.centralized:CentralizedWrapper",
+        {"env": "paper_disturbed", "residual": True}),
+}
+
+
+def register_gym_envs():
+    """Register the single-agent wrappers with Gymnasium (idempotent)."""
+    import gymnasium
+
+    for env_id, (entry, kwargs) in GYM_ENVS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(env_id, entry_point=entry, kwargs=dict(kwargs),
+                               disable_env_checker=False)
+
+
+__all__ = ["FEATURES", "CentralizedWrapper", "LeaderSelectWrapper", "ResidualParallelEnv",
+           "ResidualWrapper", "register_gym_envs"]

@@ -1,0 +1,240 @@
+"""Residual policies on top of the paper's controller.
+
+``ResidualWrapper(env, scale=0.3, features=("reference", "disturbance", "integral"))`` turns
+each agent's action into a *residual* ``r in [-1, 1]^2`` on the reference controller:
+
+``a = clip(tau_ref / torque_limit + scale * r, -1, 1)``
+
+where ``tau_ref`` is :class:`formation_env.ReferencePolicy`'s torque before its clipping, computed
+from the same observation the agent sees.  A zero residual therefore gives exactly the
+``ReferencePolicy`` action (bit for bit) and the same trajectory.
+
+It wraps either
+
+* a PettingZoo ``ParallelEnv`` of formation_env (``formation_env.parallel_env(...)``): the result
+  is a ``ParallelEnv`` (:class:`ResidualParallelEnv`) with the same agents, or
+* a stable-baselines3 ``VecEnv`` whose slots are single robots (``formation_env.make_sb3_vec_env``):
+  the result is a ``VecEnvWrapper`` (:class:`formation_env.wrappers.vec.ResidualVecEnv`); SB3 is
+  imported only then.
+
+Observation features (optional, appended to each agent's observation in this order)
+-----------------------------------------------------------------------------------
+
+=================  ===  =========================================================  =========
+feature            dim  meaning                                                    bound
+=================  ===  =========================================================  =========
+``reference``      2    the reference action ``clip(tau_ref / torque_limit)``       1
+``disturbance``    2    disturbance-observer estimate of the unmodelled wheel      2
+                        torque (friction, payload, disturbance), per wheel, over
+                        ``torque_limit``: the nominal model's torque for the
+                        observed acceleration minus the applied torque of the
+                        previous step, low-pass filtered (``disturbance_filter``)
+``integral``       2    leaky integral of the tracking error ``(e1, e2)`` [m s],   5
+                        time constant ``integral_leak`` seconds
+=================  ===  =========================================================  =========
+
+The last two are what a residual needs to cancel an unknown constant friction or payload (the
+reference controller has no integral action, and a memoryless policy cannot know the
+disturbance from one observation).  They use only the agent's own observations and actions.
+``features=()`` leaves the observation unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+from formation_env.policies import _scenario_of
+from formation_env.sim import controller_from_observation
+
+FEATURES = ("reference", "disturbance", "integral")
+FEATURE_BOUNDS = {"reference": 1.0, "disturbance": 2.0, "integral": 5.0}
+DEFAULT_SCALE = 0.3
+
+
+def _check_features(features):
+    features = tuple(features)
+    for f in features:
+        if f not in FEATURES:
+            raise ValueError(f"features: unknown feature {f!r}; allowed: {list(FEATURES)}")
+    if len(set(features)) != len(features):
+        raise ValueError(f"features: repeated entries in {list(features)}")
+    return tuple(f for f in FEATURES if f in features)  # canonical order
+
+
+class ResidualCore:
+    """Array logic shared by the ParallelEnv and VecEnv wrappers, for ``S`` independent robot
+    slots (``(S, obs_dim)`` observations, ``(S, 2)`` residuals); holds the feature state."""
+
+    def __init__(self, scenario, num_slots, scale=DEFAULT_SCALE, features=FEATURES,
+                 disturbance_filter=0.5, integral_leak=5.0):
+        if not np.isfinite(scale) or scale < 0:
+            raise ValueError(f"scale: expected a finite number >= 0, got {scale!r}")
+        if not 0.0 < disturbance_filter <= 1.0:
+            raise ValueError(f"disturbance_filter: expected a number in (0, 1], "
+                             f"got {disturbance_filter!r}")
+        if not integral_leak > 0:
+            raise ValueError(f"integral_leak: expected seconds > 0, got {integral_leak!r}")
+        self.scenario = scenario
+        self.scale = float(scale)
+        self.features = _check_features(features)
+        self.alpha = float(disturbance_filter)
+        self.leak = float(integral_leak)
+        self.num_slots = int(num_slots)
+        self.dt = scenario.dt
+        self.torque_limit = scenario.model.torque_limit
+        self.nominal = scenario.model.plant()
+        self.params = dict(num_robots=scenario.num_robots, num_tasks=len(scenario.tasks),
+                           gains=scenario.control.gains, nominal=self.nominal)
+        self.extra_dim = 2 * len(self.features)
+        self.feature_high = np.repeat([FEATURE_BOUNDS[f] for f in self.features], 2)
+        self.reset_state()
+
+    def reset_state(self, slots=slice(None)):
+        if isinstance(slots, slice) and slots == slice(None):
+            S = self.num_slots
+            self.estimate = np.zeros((S, 2))
+            self.integral = np.zeros((S, 2))
+            self.prev_vel = np.zeros((S, 2))
+            self.prev_applied = np.zeros((S, 2))
+            self.has_prev = np.zeros(S, dtype=bool)
+            return
+        for arr in (self.estimate, self.integral, self.prev_vel, self.prev_applied):
+            arr[slots] = 0.0
+        self.has_prev[slots] = False
+
+    def reference(self, obs):
+        """Reference torque over ``torque_limit``, unclipped, ``(S, 2)`` float64."""
+        return controller_from_observation(obs, **self.params) / self.torque_limit
+
+    def action(self, obs, residual):
+        """Normalised action ``(S, 2)`` float32 and remembers it (for the observer)."""
+        residual = np.clip(np.asarray(residual, dtype=np.float64), -1.0, 1.0)
+        act = np.clip(self.reference(obs) + self.scale * residual, -1.0, 1.0).astype(np.float32)
+        self.prev_applied = act.astype(np.float64)
+        self.prev_vel = np.asarray(obs, dtype=np.float64)[:, 0:2].copy()
+        self.has_prev[:] = True
+        return act
+
+    def observe(self, obs, update=True):
+        """Append the features to raw observations ``(S, obs_dim)``; ``update`` advances the
+        observer and the integral with this new observation (call once per step)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if update:
+            self._update(obs)
+        parts = [obs]
+        for f in self.features:
+            if f == "reference":
+                parts.append(np.clip(self.reference(obs), -1.0, 1.0))
+            elif f == "disturbance":
+                parts.append(self.estimate)
+            else:
+                parts.append(self.integral)
+        out = np.concatenate(parts, -1).astype(np.float32)
+        k = obs.shape[-1]
+        np.clip(out[:, k:], -self.feature_high, self.feature_high, out=out[:, k:])
+        return out
+
+    def _update(self, obs):
+        nom, TL = self.nominal, self.torque_limit
+        if "disturbance" in self.features:
+            acc = (obs[:, 0:2] - self.prev_vel) / self.dt
+            tau = self.prev_applied * TL
+            r, R = nom.wheel_radius, nom.half_axle
+            force_v = (tau[:, 0] + tau[:, 1]) / r - nom.mbar_v * acc[:, 0] \
+                - nom.coriolis * self.prev_vel[:, 1] ** 2
+            force_w = R * (tau[:, 0] - tau[:, 1]) / r - nom.mbar_w * acc[:, 1]
+            est = np.stack([0.5 * r * (force_v + force_w / R),
+                            0.5 * r * (force_v - force_w / R)], -1) / TL
+            est = np.clip(est, -FEATURE_BOUNDS["disturbance"], FEATURE_BOUNDS["disturbance"])
+            new = (1.0 - self.alpha) * self.estimate + self.alpha * est
+            self.estimate = np.where(self.has_prev[:, None], new, 0.0)
+        if "integral" in self.features:
+            e = obs[:, 2:4]
+            self.integral = np.clip(self.integral * (1.0 - self.dt / self.leak) + self.dt * e,
+                                    -FEATURE_BOUNDS["integral"], FEATURE_BOUNDS["integral"])
+
+    def observation_bounds(self, low, high):
+        return (np.concatenate([low, -self.feature_high]).astype(np.float32),
+                np.concatenate([high, self.feature_high]).astype(np.float32))
+
+
+def _is_vec_env(env):
+    return all(hasattr(env, a) for a in ("step_async", "step_wait", "num_envs", "env_method"))
+
+
+class ResidualParallelEnv(BaseParallelWrapper):
+    """A formation ``ParallelEnv`` whose actions are residuals on the reference controller.
+
+    See the module docstring.  ``infos[agent]["action"]`` is the normalised torque applied.
+    """
+
+    def __init__(self, env, scale=DEFAULT_SCALE, features=FEATURES, disturbance_filter=0.5,
+                 integral_leak=5.0):
+        super().__init__(env)
+        self.scenario = _scenario_of(env)
+        self.core = ResidualCore(self.scenario, len(env.possible_agents), scale, features,
+                                 disturbance_filter, integral_leak)
+        self._obs = None
+        self.observation_spaces, self.action_spaces = {}, {}
+        for a in env.possible_agents:
+            base = env.observation_space(a)
+            low, high = self.core.observation_bounds(base.low, base.high)
+            self.observation_spaces[a] = spaces.Box(low, high, dtype=np.float32)
+            self.action_spaces[a] = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+
+    @property
+    def scale(self):
+        return self.core.scale
+
+    def observation_space(self, agent):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent):
+        return self.action_spaces[agent]
+
+    def _stack(self, obs):
+        return np.stack([obs[a] for a in self.possible_agents])
+
+    def _wrap_obs(self, raw):
+        aug = self.core.observe(raw)
+        return {a: aug[i].copy() for i, a in enumerate(self.possible_agents)}
+
+    def reset(self, seed=None, options=None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self.scenario = _scenario_of(self.env)
+        self.core.reset_state()
+        self._obs = self._stack(obs)
+        return self._wrap_obs(self._obs), infos
+
+    def step(self, actions):
+        if self._obs is None:
+            raise ValueError("step: call reset() before the first step()")
+        names = self.possible_agents
+        missing = [a for a in names if a not in actions]
+        if missing:
+            raise ValueError(f"actions: missing agent {missing[0]!r}")
+        residual = np.stack([np.asarray(actions[a], dtype=np.float64).reshape(2) for a in names])
+        if not np.isfinite(residual).all():
+            bad = names[int(np.flatnonzero(~np.isfinite(residual).all(-1))[0])]
+            raise ValueError(f"actions[{bad!r}]: expected finite numbers")
+        act = self.core.action(self._obs, residual)
+        obs, rewards, terms, truncs, infos = self.env.step(dict(zip(names, act)))
+        self._obs = self._stack(obs)
+        for i, a in enumerate(names):
+            infos[a]["action"] = act[i].copy()
+        return self._wrap_obs(self._obs), rewards, terms, truncs, infos
+
+
+class ResidualWrapper:
+    """``ResidualWrapper(env, scale=0.3, features=(...))``: a :class:`ResidualParallelEnv` for a
+    PettingZoo ParallelEnv, a :class:`~formation_env.wrappers.vec.ResidualVecEnv` for an SB3
+    VecEnv of robot slots.  See the module docstring."""
+
+    def __new__(cls, env, scale=DEFAULT_SCALE, features=FEATURES, **kwargs):
+        if _is_vec_env(env):
+            from formation_env.wrappers.vec import ResidualVecEnv
+
+            return ResidualVecEnv(env, scale=scale, features=features, **kwargs)
+        return ResidualParallelEnv(env, scale=scale, features=features, **kwargs)
