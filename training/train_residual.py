@@ -1,0 +1,281 @@
+"""Residual PPO on the paper's controller, with parameter sharing, over paper_disturbed.
+
+    python training/train_residual.py                          # the run in docs/results.md
+    python training/train_residual.py --total-timesteps 4000 --out-dir /tmp/smoke
+    python training/train_residual.py --out-dir runs/residual --resume
+
+Every robot of every batched env is one slot of an SB3 VecEnv (``make_sb3_vec_env``), so one
+policy is shared by all robots.  Each slot's action is a residual in [-1, 1]^2, scaled by
+``--scale`` and added to the reference controller's normalised torque
+(:class:`formation_env.wrappers.ResidualWrapper`), with the observer and integral features.
+Observations and rewards are normalised by ``VecNormalize``.  The reward is the training
+reward of :class:`TrainingReward` (``--reward tracking``: minus the robot's own tracking error,
+minus a separation penalty below ``--safe-distance``), with the collision termination switched
+off (``--train-overrides``); ``--reward env`` uses the env's reward instead.  docs/results.md
+explains why (on the env's reward PPO learns to spread the formation).
+
+Every ``--checkpoint-every`` agent-steps the model and the VecNormalize statistics are written
+to ``<out-dir>/checkpoints/`` (temporary file + ``os.replace``, then ``latest.json`` pointing
+at both, also atomically); ``--resume`` continues from ``latest.json`` with the same statistics
+and timestep count.  At the end the model is saved to ``<out-dir>/final`` (and ``--save-to``)
+and evaluated against ReferencePolicy on ``--eval-episodes`` held-out seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pickle
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+@dataclass
+class Args:
+    # environment
+    scenario: str = "paper_disturbed"
+    num_envs: int = 32  # batched envs; slots = num_envs x robots
+    max_cycles: int = 0  # 0: the scenario's full path
+    scale: float = 0.3  # residual scale, fraction of the torque limit
+    features: str = "reference,disturbance,integral"
+    seed: int = 1
+    # scenario overrides for training only (JSON); evaluation uses the plain scenario.  The env
+    # ends an episode at a collision while every step's reward is negative, so ending early
+    # pays: train without that termination and with a large per-step collision penalty instead.
+    train_overrides: str = '{"terminate_on_collision": false}'
+    # training reward (TrainingReward below) instead of the env's: -|own tracking error| -
+    # w_sep sum_j max(safe - distance_j, 0)^2; "env" keeps the env's reward.
+    reward: str = "tracking"
+    safe_distance: float = 2.0  # m, between reference points
+    w_sep: float = 50.0
+    # PPO
+    total_timesteps: int = 3_000_000  # agent-steps (slot steps)
+    learning_rate: float = 3e-4
+    n_steps: int = 128  # per slot, per rollout
+    batch_size: int = 2048
+    n_epochs: int = 5
+    gamma: float = 0.97
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    log_std_init: float = -1.0
+    net_arch: str = "64,64"
+    # bookkeeping
+    out_dir: str = "runs/residual"
+    checkpoint_every: int = 250_000
+    resume: bool = False
+    save_to: str = ""  # copy the final model here too (e.g. training/models/residual)
+    eval_episodes: int = 20
+    eval_seed: int = 10_000  # first held-out evaluation seed
+    torch_threads: int = 1
+    progress: bool = True
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type == "bool" or isinstance(f.default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            p.add_argument(flag, type=type(f.default), default=f.default)
+    return Args(**vars(p.parse_args(argv)))
+
+
+def _training_reward_wrapper():
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class TrainingReward(VecEnvWrapper):
+        """Per-slot reward from the slot's own next observation: ``-|(e1, e2)| - w_sep
+        sum_j max(safe - |(dx_j, dy_j)|, 0)^2``.  Linear in the tracking error, so steady
+        offsets count as much as re-formation transients (the env's squared errors are dominated
+        by the transients); every term is the robot's own, so credit assignment under
+        parameter sharing is direct.  Tracking every reference exactly is a zero formation
+        error."""
+
+        def __init__(self, venv, num_tasks, safe, w_sep):
+            super().__init__(venv)
+            self.k0, self.safe, self.w_sep = 12 + num_tasks, safe, w_sep
+
+        def reset(self):
+            return self.venv.reset()
+
+        def _reward(self, obs):
+            err = np.hypot(obs[:, 2], obs[:, 3])
+            nb = obs[:, self.k0:].reshape(len(obs), -1, 4)
+            dist = np.hypot(nb[..., 0], nb[..., 1])
+            return -err - self.w_sep * np.sum(np.maximum(self.safe - dist, 0.0) ** 2, -1)
+
+        def step_wait(self):
+            obs, _, dones, infos = self.venv.step_wait()
+            last = np.array(obs, dtype=np.float64)
+            for i in np.flatnonzero(dones):
+                last[i] = infos[i]["terminal_observation"]
+            return obs, self._reward(last).astype(np.float32), dones, infos
+
+    return TrainingReward
+
+
+def make_vec_env(args: Args, seed: int):
+    """The batched SB3 VecEnv of robot slots, wrapped with the residual."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    import formation_env
+    from formation_env.wrappers import ResidualWrapper
+
+    max_cycles = args.max_cycles or None
+    overrides = json.loads(args.train_overrides) if args.train_overrides else {}
+    venv = formation_env.make_sb3_vec_env(args.scenario, num_envs=args.num_envs, seed=seed,
+                                          max_cycles=max_cycles, **overrides)
+    venv = VecMonitor(venv)  # episode returns (the env's reward) for the logs
+    scenario = formation_env.load_scenario(args.scenario)
+    if args.reward == "tracking":
+        venv = _training_reward_wrapper()(venv, len(scenario.tasks), args.safe_distance,
+                                          args.w_sep)
+    elif args.reward != "env":
+        raise ValueError(f"--reward: expected 'tracking' or 'env', got {args.reward!r}")
+    features = [f for f in args.features.split(",") if f]
+    return ResidualWrapper(venv, scale=args.scale, features=features, scenario=scenario)
+
+
+def atomic_write(path: Path, write):
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(model, venv, ckpt_dir: Path, args: Args, wall: float):
+    """model_<steps>.zip + vecnormalize_<steps>.pkl, then latest.json (each atomic)."""
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    steps = int(model.num_timesteps)
+    mpath, vpath = ckpt_dir / f"model_{steps}.zip", ckpt_dir / f"vecnormalize_{steps}.pkl"
+
+    atomic_write(mpath, lambda tmp: (model.save(tmp), _unzip_suffix(tmp)))
+    atomic_write(vpath, lambda tmp: tmp.write_bytes(pickle.dumps(venv)))
+    info = dict(num_timesteps=steps, model=mpath.name, vecnormalize=vpath.name,
+                wall_time=wall, args=dataclasses.asdict(args))
+    atomic_write(ckpt_dir / "latest.json", lambda tmp: tmp.write_text(json.dumps(info, indent=1)))
+    for old in ckpt_dir.glob("*_*.*"):  # keep only the latest pair
+        if old.name not in (mpath.name, vpath.name) and ".tmp" not in old.name:
+            old.unlink()
+    return info
+
+
+def save_final(model, venv, directory: Path, args: Args, extra: dict):
+    directory.mkdir(parents=True, exist_ok=True)
+    atomic_write(directory / "model.zip", lambda tmp: (model.save(tmp), _unzip_suffix(tmp)))
+    atomic_write(directory / "vecnormalize.pkl", lambda tmp: tmp.write_bytes(pickle.dumps(venv)))
+    cfg = dict(kind="residual", scenario=args.scenario, scale=args.scale, features=args.features,
+               args=dataclasses.asdict(args), **extra)
+    atomic_write(directory / "config.json", lambda tmp: tmp.write_text(json.dumps(cfg, indent=1)))
+
+
+def _unzip_suffix(tmp: Path):
+    """SB3 appends .zip to names without it."""
+    z = Path(str(tmp) + ".zip")
+    if z.exists():
+        z.replace(tmp)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.torch_threads)
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    out = Path(args.out_dir)
+    ckpt_dir = out / "checkpoints"
+    out.mkdir(parents=True, exist_ok=True)
+    start_wall, prior_wall = time.time(), 0.0
+
+    if args.resume and (ckpt_dir / "latest.json").exists():
+        info = json.loads((ckpt_dir / "latest.json").read_text())
+        steps_done = int(info["num_timesteps"])
+        prior_wall = float(info.get("wall_time", 0.0))
+        raw = make_vec_env(args, seed=args.seed + steps_done)  # fresh episodes after resuming
+        venv = VecNormalize.load(str(ckpt_dir / info["vecnormalize"]), raw)
+        venv.training = True
+        model = PPO.load(ckpt_dir / info["model"], env=venv, device="cpu",
+                         tensorboard_log=str(out / "tb"))
+        print(f"resumed from {info['model']} at {steps_done} steps")
+    else:
+        if args.resume:
+            print("no checkpoint to resume from; starting fresh")
+        raw = make_vec_env(args, seed=args.seed)
+        venv = VecNormalize(raw, norm_obs=True, norm_reward=True, gamma=args.gamma)
+        arch = [int(x) for x in args.net_arch.split(",") if x]
+        model = PPO("MlpPolicy", venv, learning_rate=args.learning_rate, n_steps=args.n_steps,
+                    batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
+                    gae_lambda=args.gae_lambda, clip_range=args.clip_range,
+                    ent_coef=args.ent_coef, vf_coef=args.vf_coef,
+                    max_grad_norm=args.max_grad_norm, seed=args.seed, device="cpu",
+                    policy_kwargs=dict(net_arch=dict(pi=arch, vf=arch),
+                                       log_std_init=args.log_std_init),
+                    tensorboard_log=str(out / "tb"), verbose=0)
+        steps_done = 0
+
+    class Checkpoint(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.next = (steps_done // args.checkpoint_every + 1) * args.checkpoint_every
+
+        def _on_step(self):
+            if self.num_timesteps >= self.next:
+                save_checkpoint(self.model, self.model.get_env(), ckpt_dir, args,
+                                prior_wall + time.time() - start_wall)
+                self.next += args.checkpoint_every
+            return True
+
+        def _on_rollout_end(self):
+            env = self.model.get_env()
+            self.logger.record("train/wall_time", prior_wall + time.time() - start_wall)
+            self.logger.record("residual/obs_rms_count", float(env.obs_rms.count))
+
+    callbacks = [Checkpoint()]
+    if args.progress:
+        callbacks.append(ProgressBarCallback())
+    remaining = max(args.total_timesteps - steps_done, 0)
+    if remaining:
+        model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
+                    tb_log_name="ppo")
+    wall = prior_wall + time.time() - start_wall
+    save_checkpoint(model, venv, ckpt_dir, args, wall)
+    extra = dict(num_timesteps=int(model.num_timesteps), wall_time_s=wall)
+    final = out / "final"
+    save_final(model, venv, final, args, extra)
+    if args.save_to:
+        save_final(model, venv, Path(args.save_to), args, extra)
+    print(f"trained {model.num_timesteps} agent-steps in {wall:.0f} s; saved {final}")
+
+    if args.eval_episodes:
+        from training.evaluate import RESIDUAL_METRICS, evaluate, format_table
+
+        results = {}
+        for name, policy in (("reference", "reference"), ("residual PPO", str(final))):
+            _, summ, _ = evaluate(policy, args.scenario, args.eval_episodes, args.eval_seed)
+            results[name] = summ
+        table = format_table(results, RESIDUAL_METRICS)
+        print(table)
+        (out / "eval.md").write_text(table + "\n")
+        (out / "eval.json").write_text(json.dumps(results, indent=1))
+    venv.close()
+    return model
+
+
+if __name__ == "__main__":
+    main()
