@@ -40,10 +40,14 @@ Action space
 ==  =========  ===================================================================
 
 Wheel torque = ``clip(a, -1, 1) * env.unwrapped.torque_limit`` [N m].  Out-of-range actions
-are clipped (the clipped action is what the effort penalty sees).  A NaN or infinite entry, a
-shape other than ``(2,)``, a non-numeric dtype, or a missing or unknown agent key raises
-``ValueError`` naming the agent.  Unlike MPE2, the AEC factory adds no
-``ClipOutOfBoundsWrapper``: the env clips by itself and its errors name the agent.
+are clipped (the clipped action is what the effort penalty sees), however large.  Any array-like
+of two numbers is accepted (NumPy arrays of any integer, float or bool dtype, Python lists and
+tuples; booleans count as 0 and 1, as in Gymnasium's ``Box.contains``).  A NaN or infinite
+entry, a shape other than ``(2,)``, a non-numeric dtype (strings, complex, objects, ``None``,
+Python integers beyond 64 bits), or a missing or unknown agent key raises ``ValueError`` naming
+the agent, and the step is not taken: the env is left as it was.  Unlike MPE2, the AEC factory
+adds no ``ClipOutOfBoundsWrapper``: the env clips by itself; the AEC env checks each action as
+it is given, so a refused action names its agent at once and that agent may simply act again.
 
 Observation space
 -----------------
@@ -93,7 +97,10 @@ max(L - R_ij, 0)^2 - w_collision [body of i overlaps another] - w_effort |a_i|^2
 + w_task [the active zone's task is led by a robot that has the skill]``
 
 with ``e_shape`` the RMS over followers of their position error relative to the leader's,
-``R_ij`` the distance between reference points and ``L`` the repulsion range.
+``R_ij`` the distance between reference points and ``L`` the repulsion range.  Default
+weights: tracking 1, formation 1, separation 5, collision 2000, effort 0.01, task 0.1.  Every
+other term is a cost, so the collision weight is set above the cost of a whole episode: a
+policy can never gain by ending an episode early in a crash.
 
 Episode end
 -----------
@@ -160,7 +167,6 @@ Version history
 from __future__ import annotations
 
 import copy
-import math
 import warnings
 from collections.abc import Mapping
 
@@ -168,7 +174,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from formation_env import sim as simulation
 from formation_env.scenario import Scenario, load_scenario
@@ -180,6 +187,7 @@ RENDER_MODES = ("human", "rgb_array")
 MAX_RENDER_FPS = 60
 POSITION_BOUND = 1000.0  # m, world positions in the state vector
 RESET_OPTIONS = ("poses", "scenario")
+NUMERIC_KINDS = "biuf"  # NumPy dtype kinds accepted as actions: bool, int, uint, float
 
 
 def agent_names(num_robots: int) -> list[str]:
@@ -414,12 +422,12 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
             raise ValueError(f"actions: unknown agent {unknown[0]!r}; agents are {names}")
         try:
             arr = np.asarray(rows)
-        except (TypeError, ValueError):  # ragged shapes
+        except Exception:  # ragged shapes, or a failing __array__: explained below
             arr = None
-        if arr is None or arr.dtype.kind not in "iuf" or arr.shape != (len(names), 2):
+        if arr is None or arr.dtype.kind not in NUMERIC_KINDS or arr.shape != (len(names), 2):
             self._explain_bad_action(actions)
         arr = arr.astype(np.float64)
-        if not math.isfinite(arr.sum()):  # one reduction catches any NaN or inf
+        if not np.isfinite(arr).all():  # not arr.sum(): huge finite actions would overflow it
             self._explain_bad_action(actions)
         np.minimum(arr, 1.0, out=arr)  # clip; ufuncs are cheaper than np.clip here
         return np.maximum(arr, -1.0, out=arr)
@@ -427,20 +435,24 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
     def _explain_bad_action(self, actions):
         """Find the first bad action and raise a ValueError naming its agent."""
         for a in self.possible_agents:
-            value = actions[a]
-            try:
-                arr = np.asarray(value)
-            except (TypeError, ValueError):
-                arr = np.asarray(value, dtype=object)
-            if arr.dtype.kind not in "iuf":
-                raise ValueError(f"actions[{a!r}]: expected 2 numbers (right, left), got dtype "
-                                 f"{arr.dtype} ({value!r})")
-            if arr.shape != (2,):
-                raise ValueError(f"actions[{a!r}]: expected shape (2,) (right, left), got "
-                                 f"shape {arr.shape}")
-            if not np.isfinite(arr).all():
-                raise ValueError(f"actions[{a!r}]: expected finite numbers, got {arr.tolist()}")
+            self._check_one_action(a, actions[a])
         raise AssertionError("no bad action found")  # pragma: no cover
+
+    def _check_one_action(self, agent, value):
+        """Raise a ValueError naming ``agent`` unless ``value`` is 2 finite numbers."""
+        try:
+            arr = np.asarray(value)
+        except Exception as exc:  # ragged, or a failing __array__ (e.g. a tensor needing grad)
+            raise ValueError(f"actions[{agent!r}]: expected 2 numbers (right, left), got "
+                             f"{value!r} ({type(exc).__name__}: {exc})") from exc
+        if arr.dtype.kind not in NUMERIC_KINDS:
+            raise ValueError(f"actions[{agent!r}]: expected 2 numbers (right, left), got dtype "
+                             f"{arr.dtype} ({value!r})")
+        if arr.shape != (2,):
+            raise ValueError(f"actions[{agent!r}]: expected shape (2,) (right, left), got "
+                             f"shape {arr.shape}")
+        if not np.isfinite(arr).all():
+            raise ValueError(f"actions[{agent!r}]: expected finite numbers, got {arr.tolist()}")
 
     # --- observations and infos ------------------------------------------------------------------
 
@@ -497,6 +509,30 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         if self._renderer is not None:
             self._renderer.close()
 
+    # --- pickling --------------------------------------------------------------------------------
+
+    def __getstate__(self):
+        """The whole env (simulation, generators, episode flags), so that a copy made mid-episode
+        continues it exactly; not the renderer's pygame objects (its trails are kept)."""
+        state = self.__dict__.copy()
+        renderer = state.pop("_renderer")
+        state["_trails"] = None if renderer is None else [list(t) for t in renderer.trails]
+        return state
+
+    def __setstate__(self, state):
+        state = dict(state)
+        trails = state.pop("_trails", None)
+        if "sim" not in state:  # an EzPickle state (constructor arguments only)
+            EzPickle.__setstate__(self, state)
+            return
+        self.__dict__.update(state, _renderer=None)
+        if self.render_mode is not None:
+            from formation_env.render import Renderer
+
+            self._renderer = Renderer(self.scenario, self.render_mode, self.metadata["render_fps"])
+            for trail, points in zip(self._renderer.trails, trails or [], strict=False):
+                trail.extend(points)
+
 
 def parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides):
     """The formation env as a PettingZoo ``ParallelEnv`` (see the module docstring)."""
@@ -504,11 +540,28 @@ def parallel_env(scenario="paper", render_mode=None, max_cycles=None, **override
                                 **overrides)
 
 
+class FormationAECEnv(parallel_to_aec_wrapper):
+    """PettingZoo's ``parallel_to_aec`` of the ParallelEnv, checking each action when it is
+    given: a bad one raises ``ValueError`` naming the agent and is not recorded, so the same
+    agent is still selected and may act again (without the check, the refusal would come at the
+    cycle's last agent, naming another one, and every later step of the cycle would fail)."""
+
+    def step(self, action):
+        agent = self.agent_selection
+        if self.terminations[agent] or self.truncations[agent]:
+            if action is not None:
+                raise ValueError(f"actions[{agent!r}]: the agent is done; step(None) for it, "
+                                 f"or reset()")
+        else:
+            self.env._check_one_action(agent, action)
+        super().step(action)
+
+
 def env(scenario="paper", render_mode=None, max_cycles=None, **overrides):
-    """The AEC version: ``parallel_to_aec`` of :func:`parallel_env`, which adds PettingZoo's
-    ``OrderEnforcingWrapper``."""
-    return parallel_to_aec(parallel_env(scenario, render_mode=render_mode,
-                                        max_cycles=max_cycles, **overrides))
+    """The AEC version: :class:`FormationAECEnv` (``parallel_to_aec`` of :func:`parallel_env`,
+    checking each action as it is given) in PettingZoo's ``OrderEnforcingWrapper``."""
+    return OrderEnforcingWrapper(FormationAECEnv(parallel_env(
+        scenario, render_mode=render_mode, max_cycles=max_cycles, **overrides)))
 
 
 raw_env = FormationParallelEnv

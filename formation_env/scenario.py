@@ -114,7 +114,9 @@ class Reward:
     tracking: float = 1.0  # per m^2 of own position error
     formation: float = 1.0  # per m^2 of shape error
     separation: float = 5.0  # per m^2 of intrusion below L
-    collision: float = 10.0  # per step with a body overlap
+    # per step with a body overlap; larger than any episode's cost (about 1.5e3 for the
+    # paper's controller on paper_disturbed), so that ending an episode by a crash never pays
+    collision: float = 2000.0
     effort: float = 0.01  # per unit squared normalised torque
     task: float = 0.1  # per step while the zone's task is led by a capable robot
 
