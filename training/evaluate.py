@@ -44,6 +44,7 @@ if str(ROOT) not in sys.path:
 import formation_env  # noqa: E402
 from formation_env.wrappers.leader import RULES  # noqa: E402
 from formation_env.wrappers.residual import ResidualCore  # noqa: E402
+from training import checkpoints  # noqa: E402
 
 RESIDUAL_METRICS = ("formation_error", "tracking_error", "min_separation", "collisions", "return")
 LEADER_METRICS = ("settle_time", "settled", "formation_error", "min_separation", "collisions",
@@ -54,7 +55,18 @@ LEADER_METRICS = ("settle_time", "settled", "formation_error", "min_separation",
 
 
 def load_config(path) -> dict:
-    return json.loads((Path(path) / "config.json").read_text())
+    """``config.json`` of a model directory; a missing or damaged one is a
+    :class:`training.checkpoints.CheckpointError` naming it."""
+    return checkpoints.read_json(Path(path) / "config.json")
+
+
+def load_model(cls, model_dir, **kwargs):
+    """``model.zip`` of a model directory, checked against the size and SHA-256 recorded in
+    its ``config.json`` (if any) and for zip damage: a clear error naming the file."""
+    model_dir = Path(model_dir)
+    return checkpoints.load_model(cls, model_dir / "model.zip",
+                                  record=checkpoints.model_file_record(model_dir, "model.zip"),
+                                  recorded_in=model_dir / "config.json", **kwargs)
 
 
 CONTROL_BASELINES = ("reference", "observer")
@@ -66,6 +78,9 @@ def kind_of(policy: str) -> str:
     if policy in RULES:
         return "rule"
     path = Path(policy)
+    if path.is_dir() and not (path / "model.zip").exists():
+        raise checkpoints.CheckpointError(f"{path / 'model.zip'}: missing (policy {policy!r} is "
+                                          f"a directory but not a model directory)")
     if not (path / "model.zip").exists():
         raise ValueError(f"policy: {policy!r} is neither a baseline (reference, observer, "
                          f"{', '.join(RULES)}) nor a model directory with model.zip")
@@ -78,15 +93,19 @@ class ResidualModelPolicy:
     :class:`formation_env.wrappers.ResidualWrapper` does."""
 
     def __init__(self, model_dir, scenario):
-        import pickle
-
         from stable_baselines3 import PPO
 
         model_dir = Path(model_dir)
         cfg = load_config(model_dir)
-        self.model = PPO.load(model_dir / "model.zip", device="cpu")
-        with open(model_dir / "vecnormalize.pkl", "rb") as f:
-            vn = pickle.load(f)
+        for key in ("scale", "features"):
+            if key not in cfg:
+                raise checkpoints.CheckpointError(f"{model_dir / 'config.json'}: no {key!r} "
+                                                  f"(not written by train_residual.py?)")
+        self.model = load_model(PPO, model_dir, device="cpu")
+        vn = checkpoints.load_vecnormalize(
+            model_dir / "vecnormalize.pkl",
+            record=checkpoints.model_file_record(model_dir, "vecnormalize.pkl", cfg),
+            recorded_in=model_dir / "config.json")
         self.obs_rms, self.clip_obs, self.epsilon = vn.obs_rms, vn.clip_obs, vn.epsilon
         self.norm_obs = vn.norm_obs
         self.cfg = cfg
@@ -214,7 +233,7 @@ def leader_chooser(policy):
         return lambda w, obs: w.rule_action(policy)
     from sb3_contrib import MaskablePPO
 
-    model = MaskablePPO.load(Path(policy) / "model.zip", device="cpu")
+    model = load_model(MaskablePPO, policy, device="cpu")
 
     def choose(w, obs):
         a, _ = model.predict(obs, action_masks=w.action_masks(), deterministic=True)
@@ -381,4 +400,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(checkpoints.run_cli(main))

@@ -5,7 +5,10 @@
 
 One step of this env is one leader decision at a zone entry (four per episode on six_robots);
 between decisions the paper's controller drives the robots.  Invalid choices (robots without the
-zone's skill) are masked out.  At the end the policy is saved (``<out-dir>/final``, and
+zone's skill) are masked out.  Every ``--checkpoint-every`` decisions the model is checkpointed
+to ``<out-dir>/checkpoints/`` (:mod:`training.checkpoints`: temporary file + ``os.replace``,
+then ``latest.json``), and ``--resume`` continues from the last complete checkpoint, as in
+``train_residual.py``.  At the end the policy is saved (``<out-dir>/final``, and
 ``--save-to``) and compared on held-out seeds with the paper's fixed rule (``specialist``) and
 the ``nearest_capable`` and ``min_travel`` heuristics.
 """
@@ -23,6 +26,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from training import checkpoints  # noqa: E402
 
 
 @dataclass
@@ -42,6 +47,9 @@ class Args:
     ent_coef: float = 0.01
     net_arch: str = "64,64"
     out_dir: str = "runs/leader"
+    checkpoint_every: int = 512  # decisions
+    resume: bool = False
+    overwrite: bool = False  # start a new run over the checkpoints of an earlier one
     save_to: str = ""
     eval_episodes: int = 20
     eval_seed: int = 10_000
@@ -79,36 +87,61 @@ def _make(scenario, seed, max_cycles):
 
 def main(argv=None):
     args = parse_args(argv)
+    out = Path(args.out_dir)
+    ckpt_dir = out / "checkpoints"
+    checkpoints.refuse_overwrite(ckpt_dir, args.resume, args.overwrite)
+    # a missing or damaged checkpoint fails here, before the heavy imports
+    resume = checkpoints.read_latest(ckpt_dir) if args.resume else None
+    if args.checkpoint_every <= 0:
+        raise ValueError(f"--checkpoint-every: must be > 0, got {args.checkpoint_every}")
     import torch
 
     torch.set_num_threads(args.torch_threads)
     from sb3_contrib import MaskablePPO
-    from stable_baselines3.common.callbacks import ProgressBarCallback
+    from stable_baselines3.common.callbacks import CallbackList, ProgressBarCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
-    thunks = [_make(args.scenario, args.seed * 1000 + i, args.max_cycles)
+    t0, prior_wall = time.time(), 0.0
+    steps_done = resume["num_timesteps"] if resume is not None else 0
+    # fresh episodes after resuming
+    thunks = [_make(args.scenario, (args.seed + steps_done) * 1000 + i, args.max_cycles)
               for i in range(args.num_envs)]
     venv = (SubprocVecEnv(thunks) if args.subproc and args.num_envs > 1 else DummyVecEnv(thunks))
-    arch = [int(x) for x in args.net_arch.split(",") if x]
-    model = MaskablePPO("MlpPolicy", venv, learning_rate=args.learning_rate,
-                        n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
-                        gamma=args.gamma, gae_lambda=args.gae_lambda, ent_coef=args.ent_coef,
-                        seed=args.seed, device="cpu", tensorboard_log=str(out / "tb"),
-                        policy_kwargs=dict(net_arch=dict(pi=arch, vf=arch)), verbose=0)
-    model.learn(args.total_timesteps, tb_log_name="maskable_ppo",
-                callback=ProgressBarCallback() if args.progress else None)
-    wall = time.time() - t0
+    if resume is not None:
+        venv.seed(args.seed + steps_done)
+        info, model, _ = checkpoints.load_checkpoint(ckpt_dir, MaskablePPO, venv, device="cpu",
+                                                     tensorboard_log=str(out / "tb"))
+        prior_wall = float(info.get("wall_time", 0.0))
+        print(f"resumed from {info['model']} at {steps_done} decisions")
+    else:
+        arch = [int(x) for x in args.net_arch.split(",") if x]
+        model = MaskablePPO("MlpPolicy", venv, learning_rate=args.learning_rate,
+                            n_steps=args.n_steps, batch_size=args.batch_size,
+                            n_epochs=args.n_epochs, gamma=args.gamma, gae_lambda=args.gae_lambda,
+                            ent_coef=args.ent_coef, seed=args.seed, device="cpu",
+                            tensorboard_log=str(out / "tb"),
+                            policy_kwargs=dict(net_arch=dict(pi=arch, vf=arch)), verbose=0)
+
+    def ckpt_extra():
+        return dict(wall_time=prior_wall + time.time() - t0, args=dataclasses.asdict(args))
+
+    callbacks = [checkpoints.make_callback(ckpt_dir, args.checkpoint_every, steps_done,
+                                           vecnormalize=False, extra=ckpt_extra)]
+    if args.progress:
+        callbacks.append(ProgressBarCallback())
+    remaining = max(args.total_timesteps - steps_done, 0)
+    if remaining:
+        model.learn(remaining, tb_log_name="maskable_ppo", callback=CallbackList(callbacks),
+                    reset_num_timesteps=False)
+    wall = prior_wall + time.time() - t0
+    checkpoints.save_checkpoint(ckpt_dir, model, **ckpt_extra())
     venv.close()
     cfg = dict(kind="leader", scenario=args.scenario, wrapper={}, args=dataclasses.asdict(args),
                num_timesteps=int(model.num_timesteps), wall_time_s=wall)
     targets = [out / "final"] + ([Path(args.save_to)] if args.save_to else [])
     for d in targets:
-        d.mkdir(parents=True, exist_ok=True)
-        model.save(d / "model.zip")
-        (d / "config.json").write_text(json.dumps(cfg, indent=1))
+        checkpoints.save_model_dir(d, model, cfg)
     print(f"trained {model.num_timesteps} decisions in {wall:.0f} s; saved {out / 'final'}")
 
     if args.eval_episodes:
@@ -127,4 +160,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(checkpoints.run_cli(main))

@@ -14,11 +14,15 @@ minus a separation penalty below ``--safe-distance``), with the collision termin
 off (``--train-overrides``); ``--reward env`` uses the env's reward instead.  docs/results.md
 explains why (on the env's reward PPO learns to spread the formation).
 
-Every ``--checkpoint-every`` agent-steps the model and the VecNormalize statistics are written
-to ``<out-dir>/checkpoints/`` (temporary file + ``os.replace``, then ``latest.json`` pointing
-at both, also atomically); ``--resume`` continues from ``latest.json`` with the same statistics
-and timestep count.  At the end the model is saved to ``<out-dir>/final`` (and ``--save-to``)
-and evaluated against ReferencePolicy on ``--eval-episodes`` held-out seeds.
+Every ``--checkpoint-every`` agent-steps (at the next rollout start, after the PPO update) the
+model and the VecNormalize statistics are written to ``<out-dir>/checkpoints/``
+(:mod:`training.checkpoints`: temporary file + fsync + ``os.replace``, then ``latest.json``
+naming both with their SHA-256, also atomically; older checkpoints are deleted after that).
+``--resume`` continues from ``latest.json`` with the same statistics and timestep count; a
+missing, truncated or corrupted checkpoint is ``error: <file>: ...`` (exit status 2).  A new
+run refuses to start over an earlier run's checkpoints unless ``--overwrite``.  At the end the
+model is saved to ``<out-dir>/final`` (and ``--save-to``, same atomic writes) and evaluated
+against ReferencePolicy on ``--eval-episodes`` held-out seeds.
 """
 
 from __future__ import annotations
@@ -26,8 +30,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import pickle
 import sys
 import time
 from dataclasses import dataclass
@@ -38,6 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from training import checkpoints  # noqa: E402
 
 
 @dataclass
@@ -76,6 +80,7 @@ class Args:
     out_dir: str = "runs/residual"
     checkpoint_every: int = 250_000
     resume: bool = False
+    overwrite: bool = False  # start a new run over the checkpoints of an earlier one
     save_to: str = ""  # copy the final model here too (e.g. training/models/residual)
     eval_episodes: int = 20
     eval_seed: int = 10_000  # first held-out evaluation seed
@@ -150,47 +155,21 @@ def make_vec_env(args: Args, seed: int):
     return ResidualWrapper(venv, scale=args.scale, features=features, scenario=scenario)
 
 
-def atomic_write(path: Path, write):
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-def save_checkpoint(model, venv, ckpt_dir: Path, args: Args, wall: float):
-    """model_<steps>.zip + vecnormalize_<steps>.pkl, then latest.json (each atomic)."""
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    steps = int(model.num_timesteps)
-    mpath, vpath = ckpt_dir / f"model_{steps}.zip", ckpt_dir / f"vecnormalize_{steps}.pkl"
-
-    atomic_write(mpath, lambda tmp: (model.save(tmp), _unzip_suffix(tmp)))
-    atomic_write(vpath, lambda tmp: tmp.write_bytes(pickle.dumps(venv)))
-    info = dict(num_timesteps=steps, model=mpath.name, vecnormalize=vpath.name,
-                wall_time=wall, args=dataclasses.asdict(args))
-    atomic_write(ckpt_dir / "latest.json", lambda tmp: tmp.write_text(json.dumps(info, indent=1)))
-    for old in ckpt_dir.glob("*_*.*"):  # keep only the latest pair
-        if old.name not in (mpath.name, vpath.name) and ".tmp" not in old.name:
-            old.unlink()
-    return info
-
-
 def save_final(model, venv, directory: Path, args: Args, extra: dict):
-    directory.mkdir(parents=True, exist_ok=True)
-    atomic_write(directory / "model.zip", lambda tmp: (model.save(tmp), _unzip_suffix(tmp)))
-    atomic_write(directory / "vecnormalize.pkl", lambda tmp: tmp.write_bytes(pickle.dumps(venv)))
     cfg = dict(kind="residual", scenario=args.scenario, scale=args.scale, features=args.features,
                args=dataclasses.asdict(args), **extra)
-    atomic_write(directory / "config.json", lambda tmp: tmp.write_text(json.dumps(cfg, indent=1)))
-
-
-def _unzip_suffix(tmp: Path):
-    """SB3 appends .zip to names without it."""
-    z = Path(str(tmp) + ".zip")
-    if z.exists():
-        z.replace(tmp)
+    checkpoints.save_model_dir(directory, model, cfg, vecnormalize=venv)
 
 
 def main(argv=None):
     args = parse_args(argv)
+    out = Path(args.out_dir)
+    ckpt_dir = out / "checkpoints"
+    checkpoints.refuse_overwrite(ckpt_dir, args.resume, args.overwrite)
+    # a missing or damaged checkpoint fails here, before the heavy imports
+    resume = checkpoints.read_latest(ckpt_dir) if args.resume else None
+    if args.checkpoint_every <= 0:
+        raise ValueError(f"--checkpoint-every: must be > 0, got {args.checkpoint_every}")
     import torch
 
     torch.set_num_threads(args.torch_threads)
@@ -198,24 +177,20 @@ def main(argv=None):
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    out = Path(args.out_dir)
-    ckpt_dir = out / "checkpoints"
     out.mkdir(parents=True, exist_ok=True)
     start_wall, prior_wall = time.time(), 0.0
 
-    if args.resume and (ckpt_dir / "latest.json").exists():
-        info = json.loads((ckpt_dir / "latest.json").read_text())
-        steps_done = int(info["num_timesteps"])
-        prior_wall = float(info.get("wall_time", 0.0))
+    if resume is not None:
+        steps_done = resume["num_timesteps"]
         raw = make_vec_env(args, seed=args.seed + steps_done)  # fresh episodes after resuming
-        venv = VecNormalize.load(str(ckpt_dir / info["vecnormalize"]), raw)
-        venv.training = True
-        model = PPO.load(ckpt_dir / info["model"], env=venv, device="cpu",
-                         tensorboard_log=str(out / "tb"))
+        info, model, venv = checkpoints.load_checkpoint(ckpt_dir, PPO, raw, device="cpu",
+                                                        tensorboard_log=str(out / "tb"))
+        if venv is None:
+            raise checkpoints.CheckpointError(f"{ckpt_dir / checkpoints.LATEST}: names no "
+                                              f"VecNormalize statistics")
+        prior_wall = float(info.get("wall_time", 0.0))
         print(f"resumed from {info['model']} at {steps_done} steps")
     else:
-        if args.resume:
-            print("no checkpoint to resume from; starting fresh")
         raw = make_vec_env(args, seed=args.seed)
         venv = VecNormalize(raw, norm_obs=True, norm_reward=True, gamma=args.gamma)
         arch = [int(x) for x in args.net_arch.split(",") if x]
@@ -229,16 +204,12 @@ def main(argv=None):
                     tensorboard_log=str(out / "tb"), verbose=0)
         steps_done = 0
 
-    class Checkpoint(BaseCallback):
-        def __init__(self):
-            super().__init__()
-            self.next = (steps_done // args.checkpoint_every + 1) * args.checkpoint_every
+    def ckpt_extra():
+        return dict(wall_time=prior_wall + time.time() - start_wall,
+                    args=dataclasses.asdict(args))
 
+    class Log(BaseCallback):
         def _on_step(self):
-            if self.num_timesteps >= self.next:
-                save_checkpoint(self.model, self.model.get_env(), ckpt_dir, args,
-                                prior_wall + time.time() - start_wall)
-                self.next += args.checkpoint_every
             return True
 
         def _on_rollout_end(self):
@@ -246,7 +217,8 @@ def main(argv=None):
             self.logger.record("train/wall_time", prior_wall + time.time() - start_wall)
             self.logger.record("residual/obs_rms_count", float(env.obs_rms.count))
 
-    callbacks = [Checkpoint()]
+    callbacks = [checkpoints.make_callback(ckpt_dir, args.checkpoint_every, steps_done,
+                                           vecnormalize=True, extra=ckpt_extra), Log()]
     if args.progress:
         callbacks.append(ProgressBarCallback())
     remaining = max(args.total_timesteps - steps_done, 0)
@@ -254,7 +226,7 @@ def main(argv=None):
         model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
                     tb_log_name="ppo")
     wall = prior_wall + time.time() - start_wall
-    save_checkpoint(model, venv, ckpt_dir, args, wall)
+    checkpoints.save_checkpoint(ckpt_dir, model, venv, **ckpt_extra())
     extra = dict(num_timesteps=int(model.num_timesteps), wall_time_s=wall)
     final = out / "final"
     save_final(model, venv, final, args, extra)
@@ -278,4 +250,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(checkpoints.run_cli(main))

@@ -1,0 +1,331 @@
+"""No lost training data (issue 7, item 4): a training run killed while it writes a checkpoint
+resumes from the last complete one, and damaged checkpoints or model directories are clear
+errors naming the file.
+
+The kill is made to land inside a checkpoint write deterministically with the test hook of
+``training/checkpoints.py``: ``FORMATION_ENV_CHECKPOINT_KILL="<n>:<stage>"`` SIGKILLs the
+training process during its n-th checkpoint, after the temporary file of ``<stage>`` (model,
+vecnormalize, latest) is written and before its rename; ``"<n>:<stage>:<seconds>"`` sleeps
+there instead and the test kills the process from outside.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("sb3_contrib")
+
+from training import checkpoints, evaluate, train_leader, train_residual  # noqa: E402
+from training.checkpoints import CheckpointError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SLOTS, N_STEPS = 2 * 3, 64  # 2 envs of 3 robots; agent-steps per rollout:
+ROLLOUT = SLOTS * N_STEPS  # 384, one checkpoint per rollout
+TINY = ["--num-envs", "2", "--n-steps", str(N_STEPS), "--batch-size", "128", "--n-epochs", "1",
+        "--max-cycles", "150", "--checkpoint-every", str(ROLLOUT), "--eval-episodes", "0",
+        "--no-progress", "--net-arch", "16"]
+
+
+def _script(name, *args):
+    return [sys.executable, str(ROOT / "training" / name), *map(str, args)]
+
+
+def _env(**extra):
+    env = {k: v for k, v in os.environ.items() if k != checkpoints.KILL_HOOK}
+    return {**env, **extra}
+
+
+def _vecnorm(path):
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+# --- killed mid-checkpoint, then resumed ---------------------------------------------------------
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")
+@pytest.mark.parametrize("stage, killer", [("latest", "self"), ("model", "external")])
+def test_killed_while_writing_a_checkpoint_resumes_from_the_last_complete_one(
+        tmp_path, monkeypatch, capsys, stage, killer):
+    out = tmp_path / "run"
+    ckpt = out / "checkpoints"
+    cmd = _script("train_residual.py", "--total-timesteps", 2000, "--out-dir", out, *TINY)
+    if killer == "self":
+        # SIGKILL inside the 2nd checkpoint: model_768.zip and vecnormalize_768.pkl are complete,
+        # latest.json's new version is written to its temporary file but not renamed
+        proc = subprocess.run(cmd, env=_env(**{checkpoints.KILL_HOOK: f"2:{stage}"}),
+                              capture_output=True, text=True, timeout=180)
+        assert proc.returncode == -signal.SIGKILL, proc.stderr
+    else:
+        # the 2nd checkpoint stops while model_768.zip exists only as a temporary file; kill it
+        proc = subprocess.Popen(cmd, env=_env(**{checkpoints.KILL_HOOK: f"2:{stage}:120"}),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 150
+            while not list(ckpt.glob(f"model_{2 * ROLLOUT}.zip.*.tmp")):
+                assert proc.poll() is None, f"training ended before the kill: {proc.stderr.read()}"
+                assert time.monotonic() < deadline, "the 2nd checkpoint never started"
+                time.sleep(0.05)
+            proc.kill()
+        finally:
+            proc.kill()
+            proc.wait(timeout=30)
+            proc.stderr.close()
+        assert proc.returncode == -signal.SIGKILL
+
+    # the kill landed mid-checkpoint: a temporary file is left; latest.json still names the
+    # first (complete) checkpoint
+    assert list(ckpt.glob("*.tmp")), sorted(p.name for p in ckpt.iterdir())
+    info = checkpoints.read_latest(ckpt)  # size and SHA-256 check out
+    assert info["num_timesteps"] == ROLLOUT
+    assert (info["model"], info["vecnormalize"]) == (f"model_{ROLLOUT}.zip",
+                                                     f"vecnormalize_{ROLLOUT}.pkl")
+    if stage == "latest":  # newer complete files that latest.json does not name yet
+        assert (ckpt / f"model_{2 * ROLLOUT}.zip").exists()
+    saved = _vecnorm(ckpt / info["vecnormalize"])
+
+    # resume, recording the state right after loading
+    loaded = {}
+    real_load = checkpoints.load_checkpoint
+
+    def spy(*args, **kwargs):
+        info, model, vn = real_load(*args, **kwargs)
+        loaded.update(steps=model.num_timesteps, mean=vn.obs_rms.mean.copy(),
+                      var=vn.obs_rms.var.copy(), count=vn.obs_rms.count,
+                      ret_var=vn.ret_rms.var.copy(), training=vn.training)
+        return info, model, vn
+
+    monkeypatch.setattr(checkpoints, "load_checkpoint", spy)
+    model = train_residual.main(["--total-timesteps", "1100", "--out-dir", str(out), "--resume",
+                                 *TINY])
+    assert f"resumed from model_{ROLLOUT}.zip at {ROLLOUT} steps" in capsys.readouterr().out
+    assert loaded["steps"] == ROLLOUT
+    assert np.array_equal(loaded["mean"], saved.obs_rms.mean)
+    assert np.array_equal(loaded["var"], saved.obs_rms.var)
+    assert loaded["count"] == saved.obs_rms.count
+    assert np.array_equal(loaded["ret_var"], saved.ret_rms.var)
+    assert loaded["training"]
+
+    # the resumed run completed and wrote a newer checkpoint; temporaries and older files gone
+    assert model.num_timesteps == 3 * ROLLOUT
+    after = checkpoints.read_latest(ckpt)
+    assert after["num_timesteps"] == 3 * ROLLOUT
+    assert sorted(p.name for p in ckpt.iterdir()) == [
+        "latest.json", f"model_{3 * ROLLOUT}.zip", f"vecnormalize_{3 * ROLLOUT}.pkl"]
+    assert _vecnorm(ckpt / after["vecnormalize"]).obs_rms.count > saved.obs_rms.count
+    evaluate.load_config(out / "final")  # and a complete final model directory
+
+
+# --- damaged checkpoints: clear errors naming the file -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def good_run(tmp_path_factory):
+    """One complete tiny run: checkpoints/ (384 steps) and final/."""
+    out = tmp_path_factory.mktemp("good") / "run"
+    train_residual.main(["--total-timesteps", str(ROLLOUT), "--out-dir", str(out), *TINY])
+    return out
+
+
+@pytest.fixture
+def run(good_run, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(good_run, out)
+    return out
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def _garbage(path):
+    path.write_bytes(np.random.default_rng(0).bytes(path.stat().st_size))
+
+
+def _flip_middle_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _empty(path):
+    path.write_bytes(b"")
+
+
+DAMAGE = {"truncated": _truncate, "garbage": _garbage, "bit flip": _flip_middle_byte,
+          "empty": _empty}
+
+
+def _drop_records(json_path):
+    """Files from before size/SHA-256 records existed: the deeper checks must catch damage."""
+    obj = json.loads(json_path.read_text())
+    obj.pop("files", None)
+    json_path.write_text(json.dumps(obj))
+
+
+def _resume(out):
+    return train_residual.main(["--total-timesteps", str(2 * ROLLOUT), "--out-dir", str(out),
+                                "--resume", *TINY])
+
+
+@pytest.mark.parametrize("records", [True, False], ids=["recorded", "unrecorded"])
+@pytest.mark.parametrize("damage", list(DAMAGE))
+@pytest.mark.parametrize("which", ["model", "vecnormalize"])
+def test_damaged_checkpoint_file_is_a_clear_error(run, which, damage, records):
+    ckpt = run / "checkpoints"
+    info = json.loads((ckpt / "latest.json").read_text())
+    target = ckpt / info[which]
+    if not records:
+        _drop_records(ckpt / "latest.json")
+    DAMAGE[damage](target)
+    with pytest.raises(CheckpointError) as err:
+        _resume(run)
+    assert str(err.value).startswith(f"{target}: "), err.value
+
+
+@pytest.mark.parametrize("content, fragment", [
+    ("", "empty file"),
+    ('{"num_timesteps": 384, "model": "model_38', "not valid JSON"),
+    ("[1, 2]", "expected a JSON object"),
+    ('{"num_timesteps": "many", "model": "model_384.zip"}', "num_timesteps"),
+    ('{"num_timesteps": 384, "model": "model_999.zip"}', "model_999.zip: missing"),
+    ('{"num_timesteps": 384, "model": "../../x.zip"}', "expected a file name"),
+])
+def test_damaged_latest_json_is_a_clear_error(run, content, fragment):
+    latest = run / "checkpoints" / "latest.json"
+    latest.write_text(content)
+    with pytest.raises(CheckpointError, match=fragment) as err:
+        _resume(run)
+    assert str(latest) in str(err.value)
+
+
+def test_resume_without_checkpoint_and_fresh_run_over_one_are_refused(tmp_path, run):
+    with pytest.raises(CheckpointError, match="no checkpoint to resume from") as err:
+        _resume(tmp_path / "empty")
+    assert str(tmp_path / "empty" / "checkpoints" / "latest.json") in str(err.value)
+    # a new run would prune the earlier run's checkpoints: refused without --overwrite
+    with pytest.raises(CheckpointError, match="--overwrite"):
+        train_residual.main(["--total-timesteps", "10", "--out-dir", str(run), *TINY])
+
+
+def test_cli_errors_are_one_line_without_traceback(run, tmp_path):
+    latest = run / "checkpoints" / "latest.json"
+    latest.write_text('{"num_timesteps": 3')
+    proc = subprocess.run(_script("train_residual.py", "--out-dir", run, "--resume", *TINY),
+                          capture_output=True, text=True, timeout=120, env=_env())
+    assert proc.returncode == 2
+    assert proc.stderr.startswith(f"error: {latest}: not valid JSON"), proc.stderr
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+    proc = subprocess.run(_script("train_residual.py", "--out-dir", tmp_path / "none",
+                                  "--resume", *TINY),
+                          capture_output=True, text=True, timeout=120, env=_env())
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith(f"error: {tmp_path / 'none' / 'checkpoints' / 'latest.json'}")
+
+    model = run / "final" / "model.zip"
+    _truncate(model)
+    proc = subprocess.run(_script("evaluate.py", run / "final", "--episodes", 1, "--quiet",
+                                  "--out", tmp_path / "eval"),
+                          capture_output=True, text=True, timeout=120, env=_env())
+    assert proc.returncode == 2
+    assert proc.stderr.startswith(f"error: {model}: "), proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("records", [True, False], ids=["recorded", "unrecorded"])
+@pytest.mark.parametrize("damage", list(DAMAGE))
+@pytest.mark.parametrize("name", ["model.zip", "vecnormalize.pkl", "config.json"])
+def test_evaluate_damaged_model_directory_is_a_clear_error(run, tmp_path, name, damage,
+                                                           records):
+    final = run / "final"
+    if not records:
+        _drop_records(final / "config.json")
+    target = final / name
+    DAMAGE[damage](target)
+    with pytest.raises(CheckpointError) as err:
+        evaluate.main([str(final), "--episodes", "1", "--max-cycles", "5", "--quiet",
+                       "--out", str(tmp_path / "eval")])
+    assert str(err.value).startswith(f"{target}: "), err.value
+
+
+def test_evaluate_directory_without_model_is_a_clear_error(run, tmp_path):
+    (run / "final" / "model.zip").unlink()
+    with pytest.raises(CheckpointError, match="model.zip: missing"):
+        evaluate.main([str(run / "final"), "--quiet", "--out", str(tmp_path / "eval")])
+
+
+# --- the helpers ---------------------------------------------------------------------------------
+
+
+def test_atomic_write_failure_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "f.bin"
+    checkpoints.atomic_write(path, lambda f: f.write(b"old"))
+
+    def fail(f):
+        f.write(b"half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        checkpoints.atomic_write(path, fail)
+    assert path.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.bin"]
+    assert path.stat().st_mode & 0o777 == 0o666 & ~_umask()
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# as in test_training.py: the paper's line at 2 m/s (10 s), every task shared by two robots
+FAST_LEADER_TOML = """
+extends = "paper"
+name = "fast_shared"
+[path]
+speed = 2.0
+[[robots]]
+name = "red"
+skills = ["survey", "sampling"]
+[[robots]]
+name = "green"
+skills = ["sampling", "manipulation"]
+[[robots]]
+name = "pink"
+skills = ["manipulation", "survey"]
+"""
+
+
+def test_leader_checkpoint_and_resume(tmp_path, capsys):
+    scenario = tmp_path / "fast_shared.toml"
+    scenario.write_text(FAST_LEADER_TOML)
+    out = tmp_path / "leader"
+    common = ["--scenario", str(scenario), "--n-steps", "4", "--batch-size", "4",
+              "--num-envs", "1", "--no-subproc", "--eval-episodes", "0", "--out-dir", str(out),
+              "--no-progress", "--checkpoint-every", "4"]
+    train_leader.main(["--total-timesteps", "4", *common])
+    ckpt = out / "checkpoints"
+    first = checkpoints.read_latest(ckpt)
+    assert first["num_timesteps"] == 4 and first["vecnormalize"] is None
+    model = train_leader.main(["--total-timesteps", "8", "--resume", *common])
+    assert "resumed from model_4.zip at 4 decisions" in capsys.readouterr().out
+    assert model.num_timesteps == 8
+    assert checkpoints.read_latest(ckpt)["num_timesteps"] == 8
+    assert sorted(p.name for p in ckpt.iterdir()) == ["latest.json", "model_8.zip"]
+    _truncate(ckpt / "model_8.zip")
+    with pytest.raises(CheckpointError, match="model_8.zip"):
+        train_leader.main(["--total-timesteps", "12", "--resume", *common])
