@@ -159,6 +159,12 @@ Registration
 ``formation_env/<scenario>-v0`` (parallel and AEC), e.g.
 ``pettingzoo.make("parallel", "formation_env/paper-v0")``.
 
+Copies
+------
+``pickle`` and ``copy.deepcopy`` copy the whole env, mid-episode included (simulation, episode
+generator, flags): the copy continues the episode exactly as the original does.  A renderer is
+rebuilt with its trails; its window or surface is not copied.
+
 Version history
 ---------------
 * v0: initial release (name ``formation_v0``).
@@ -359,10 +365,13 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
     @staticmethod
     def _check_poses(poses, n):
         try:
-            arr = np.array(poses, dtype=float)
-        except (TypeError, ValueError):
+            arr = np.asarray(poses)
+        except Exception:  # ragged, or a failing __array__
+            arr = None
+        if arr is None or arr.dtype.kind not in NUMERIC_KINDS:  # not strings, complex, objects
             raise ValueError(f"options['poses']: expected {n} rows [x, y, theta] of numbers, "
-                             f"got {poses!r}") from None
+                             f"got {poses!r}")
+        arr = arr.astype(float)
         if arr.shape != (n, 3):
             raise ValueError(f"options['poses']: expected shape ({n}, 3), one [x, y, theta] "
                              f"per robot, got shape {arr.shape}")

@@ -21,10 +21,13 @@ Raw batched API: :class:`BatchedFormationEnv`
 * ``reset(seed=None, options=None) -> obs, infos``.  Environment ``b`` is reset with seed
   ``seed + b`` (so it equals ``parallel_env(...).reset(seed=seed + b)``); ``seed=None`` keeps
   each environment's generator (seeded from OS entropy the first time).  ``options`` may hold
-  ``"poses"``, ``(B, N, 3)`` start poses at rest.
+  ``"poses"``, ``(B, N, 3)`` (or ``(N, 3)`` for every env) start poses at rest, positions
+  within +-1000 m.
 * ``step(actions) -> obs, rewards, terminated, truncated, infos`` with ``actions (B, N, 2)``
-  normalised wheel torques ``(right, left)`` in ``[-1, 1]`` (clipped; NaN, inf or a wrong shape
-  raise ``ValueError``); ``obs (B, N, obs_dim)`` float32 (the layout and bounds of ``env.py``),
+  (or ``(B * N, 2)`` slot rows) normalised wheel torques ``(right, left)`` in ``[-1, 1]``
+  (clipped, however large; NaN, inf, another shape or a non-numeric dtype raise ``ValueError``
+  and the step is not taken; numeric dtypes are those of ``env.py``: int, float, bool);
+  ``obs (B, N, obs_dim)`` float32 (the layout and bounds of ``env.py``),
   ``rewards (B, N)`` float64, ``terminated``, ``truncated (B,)`` bool, with the semantics of
   ``env.py`` (termination at the path end or on a body collision if the scenario says so,
   truncation after ``max_cycles`` steps; at most one of them).
@@ -89,6 +92,7 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env import sim as simulation
+from formation_env.env import NUMERIC_KINDS, POSITION_BOUND
 from formation_env.scenario import Scenario, load_scenario
 
 ActionFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -203,18 +207,21 @@ class BatchedFormationEnv:
     def _check_actions(self, actions, name="actions"):
         """``(B, N, 2)`` float64 array (a copy), or ValueError."""
         shape = (self.num_envs, self.num_robots, 2)
+        slots = (self.num_envs * self.num_robots, 2)
         try:
-            arr = np.array(actions, dtype=np.float64)
-        except (TypeError, ValueError):
+            arr = np.asarray(actions)
+        except Exception as exc:  # ragged, or a failing __array__ (e.g. a tensor needing grad)
             raise ValueError(f"{name}: expected numbers of shape {shape}, got "
-                             f"{type(actions).__name__}") from None
+                             f"{type(actions).__name__} ({type(exc).__name__}: {exc})") from exc
+        if arr.dtype.kind not in NUMERIC_KINDS:
+            raise ValueError(f"{name}: expected numbers of shape {shape}, got dtype {arr.dtype}")
         if arr.shape != shape:
-            if arr.size == np.prod(shape) and arr.ndim in (2, 3):  # e.g. (B * N, 2) slot rows
-                arr = arr.reshape(shape)
-            else:
-                raise ValueError(f"{name}: expected shape {shape} (envs, robots, (right, left)), "
-                                 f"got shape {arr.shape}")
-        if not np.isfinite(arr.sum()):  # one reduction catches any NaN or inf
+            if arr.shape != slots:
+                raise ValueError(f"{name}: expected shape {shape} (envs, robots, (right, left)) "
+                                 f"or {slots} (slots b * N + i), got shape {arr.shape}")
+            arr = arr.reshape(shape)
+        arr = arr.astype(np.float64)  # a copy
+        if not np.isfinite(arr).all():  # not arr.sum(): huge finite actions would overflow it
             b, i = np.argwhere(~np.isfinite(arr).all(-1))[0]
             raise ValueError(f"{name}[{b}, {i}] (env {b}, robot_{i}): expected finite numbers, "
                              f"got {arr[b, i].tolist()}")
@@ -232,12 +239,22 @@ class BatchedFormationEnv:
         if options.get("poses") is None:
             return None
         shape = (self.num_envs, self.num_robots, 3)
-        poses = np.asarray(options["poses"], dtype=float)
+        try:
+            poses = np.asarray(options["poses"])
+        except Exception:  # ragged, or a failing __array__
+            poses = None
+        if poses is None or poses.dtype.kind not in NUMERIC_KINDS:
+            raise ValueError(f"options['poses']: expected numbers of shape {shape} or "
+                             f"{shape[1:]}, got {type(options['poses']).__name__}"
+                             + ("" if poses is None else f" of dtype {poses.dtype}"))
+        poses = poses.astype(float)
         if poses.shape == shape[1:]:
             poses = np.broadcast_to(poses, shape)
         if poses.shape != shape or not np.isfinite(poses).all():
             raise ValueError(f"options['poses']: expected finite numbers of shape {shape} or "
                              f"{shape[1:]}, got shape {poses.shape}")
+        if (np.abs(poses[..., :2]) > POSITION_BOUND).any():  # as env.py
+            raise ValueError(f"options['poses']: positions must be within +-{POSITION_BOUND} m")
         return poses
 
     def _infos(self, m, events):
@@ -302,14 +319,16 @@ def _vec_env_class():
             return obs.reshape(self.num_envs, self.obs_dim)
 
         def step_async(self, actions):
+            if actions is None:
+                raise ValueError(f"actions: expected numbers of shape ({self.num_envs}, 2), "
+                                 f"got None")
             self._actions = actions
 
         def step_wait(self):
             if self._actions is None:
                 raise ValueError("step_wait: call step_async(actions) first")
             actions, self._actions = self._actions, None
-            obs, rewards, terminated, truncated, infos = self.batched.step(
-                np.asarray(actions).reshape(self.batched.num_envs, self.num_robots, 2))
+            obs, rewards, terminated, truncated, infos = self.batched.step(actions)
             n = self.num_robots
             done = terminated | truncated
             slot_infos = [{} for _ in range(self.num_envs)]

@@ -438,9 +438,12 @@ def test_aec_bad_action_names_the_agent():
     a = env("paper")
     a.reset(seed=0)
     a.step(np.zeros(2, np.float32))
-    a.step(np.array([np.nan, 0.0], np.float32))
-    with pytest.raises(ValueError, match="robot_1"):
-        a.step(np.zeros(2, np.float32))  # the cycle completes: the parallel step validates
+    with pytest.raises(ValueError, match="robot_1"):  # checked as it is given
+        a.step(np.array([np.nan, 0.0], np.float32))
+    assert a.agent_selection == "robot_1"  # not recorded: robot_1 acts again
+    a.step(np.zeros(2, np.float32))
+    a.step(np.zeros(2, np.float32))
+    assert a.agent_selection == "robot_0"  # the cycle completed
 
 
 def test_step_outside_an_episode_raises():

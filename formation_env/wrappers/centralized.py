@@ -88,10 +88,21 @@ class CentralizedWrapper(gym.Env):
         return self._obs(obs), self._info(infos)
 
     def step(self, action):
-        action = np.asarray(action, dtype=np.float32).reshape(-1)
-        if action.shape[0] != sum(self._dims):
+        try:
+            action = np.asarray(action)
+        except Exception as exc:  # ragged, or a failing __array__
+            raise ValueError(f"action: expected {sum(self._dims)} numbers, got "
+                             f"{type(action).__name__} ({type(exc).__name__}: {exc})") from exc
+        if action.size != sum(self._dims):
             raise ValueError(f"action: expected shape ({sum(self._dims)},), got "
-                             f"{np.shape(action)}")
+                             f"{action.shape}")
+        action = action.reshape(-1)
+        if action.dtype.kind in "biuf":  # float32, the space's dtype; the env checks the rest
+            # clipped first, so that a huge finite value is clipped like in the env, not
+            # turned into an infinity by the cast
+            action = action.astype(np.float64)
+            action = np.where(np.isfinite(action), np.clip(action, -1.0, 1.0),
+                              action).astype(np.float32)
         parts = np.split(action, np.cumsum(self._dims)[:-1])
         obs, rewards, terms, truncs, infos = self.env.step(dict(zip(self.agents, parts)))
         r = np.array([rewards[a] for a in self.agents], dtype=float)

@@ -285,11 +285,15 @@ class LeaderSelectWrapper(gym.Env):
             raise ValueError("step: call reset() before the first step()")
         if self._pending is None:  # no decision left: the episode ended while driving
             return self._observation(), 0.0, True, False, self._info()
-        action = int(action)
-        if not 0 <= action < self.num_robots:
+        try:  # an integer (1.0 too), not 1.5, "1", None or NaN
+            index = int(action)
+            integral = bool(index == action)
+        except (TypeError, ValueError, OverflowError):
+            index, integral = -1, False
+        if not integral or not 0 <= index < self.num_robots:
             raise ValueError(f"action: expected a robot index 0..{self.num_robots - 1}, "
-                             f"got {action}")
-        self.sim.assign_leader(0, action)
+                             f"got {action!r}")
+        self.sim.assign_leader(0, index)
         reward, terminated, truncated, seg = self._drive()
         return self._observation(), reward, terminated, truncated, self._info(seg)
 

@@ -212,13 +212,8 @@ class ResidualParallelEnv(BaseParallelWrapper):
         if self._obs is None:
             raise ValueError("step: call reset() before the first step()")
         names = self.possible_agents
-        missing = [a for a in names if a not in actions]
-        if missing:
-            raise ValueError(f"actions: missing agent {missing[0]!r}")
-        residual = np.stack([np.asarray(actions[a], dtype=np.float64).reshape(2) for a in names])
-        if not np.isfinite(residual).all():
-            bad = names[int(np.flatnonzero(~np.isfinite(residual).all(-1))[0])]
-            raise ValueError(f"actions[{bad!r}]: expected finite numbers")
+        # the env's own check: (N, 2) clipped, or a ValueError naming the agent
+        residual = self.env.unwrapped._check_actions(actions)
         act = self.core.action(self._obs, residual)
         obs, rewards, terms, truncs, infos = self.env.step(dict(zip(names, act)))
         self._obs = self._stack(obs)

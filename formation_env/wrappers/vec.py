@@ -59,7 +59,15 @@ class ResidualVecEnv(VecEnvWrapper):
     def step_async(self, actions):
         if self._obs is None:
             raise ValueError("step_async: call reset() first")
-        act = self.core.action(self._obs, np.asarray(actions).reshape(self.num_envs, 2))
+        try:
+            residual = np.asarray(actions)
+        except Exception:  # ragged, or a failing __array__
+            residual = np.asarray(None)
+        if (residual.dtype.kind not in "biuf" or residual.size != 2 * self.num_envs
+                or not np.isfinite(residual).all()):  # refused before the features move on
+            raise ValueError(f"actions: expected ({self.num_envs}, 2) finite residuals, got "
+                             f"dtype {residual.dtype}, shape {residual.shape}")
+        act = self.core.action(self._obs, residual.reshape(self.num_envs, 2))
         self.venv.step_async(act)
 
     def step_wait(self):
