@@ -42,6 +42,7 @@ import numpy as np
 import formation_env
 from formation_env import metrics, plotting, zones
 from formation_env.metrics import Trajectory
+from formation_env.scenario import merge_overrides
 
 STATE_ROW = 12  # env.state() values per robot: pose, velocity, reference pose and rates
 REFERENCE_POSE = slice(5, 8)  # (x_r, y_r, theta_r) within a robot's state row
@@ -143,22 +144,14 @@ def make_env(args, render_mode=None):
     """The env for the chosen scenario, with the CLI's control overrides applied."""
     overrides = {}
     for item in args.overrides:
-        overrides = _merge(overrides, item)
+        overrides = merge_overrides(overrides, item)
     if args.leader_rule:
-        overrides = _merge(overrides, {"control": {"leader_rule": args.leader_rule}})
+        overrides = merge_overrides(overrides, {"control": {"leader_rule": args.leader_rule}})
     if args.slot_assignment:
-        overrides = _merge(overrides, {"control": {"slot_assignment": args.slot_assignment}})
+        overrides = merge_overrides(overrides,
+                                    {"control": {"slot_assignment": args.slot_assignment}})
     return formation_env.parallel_env(args.scenario, render_mode=render_mode,
                                       max_cycles=args.max_steps, **overrides)
-
-
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            value = _merge(out[key], value)
-        out[key] = value
-    return out
 
 
 def _sample(env, infos) -> dict:

@@ -365,9 +365,9 @@ def report(res) -> str:
         lines.append(f"| {b} | {_fmt(fig['rate'])} | {_fmt(fig['rate'] / 3)} | "
                      f"{_mib(fig['peak_memory_bytes'])} |")
     lines += ["", f"### Scaling with the number of robots, B = {SCALING_ENVS}", "",
-              "Scenarios from `benchmarks.bench.scaled_scenario(N)` (a wedge; N = 3 is the paper "
-              "scenario).  The observation grows as 4 (N - 1), so the work per step grows as "
-              "N^2.", "",
+              "Scenarios from `benchmarks.bench.scaled_scenario(N)` (a wedge on a straight 40 m "
+              "path, zones sized for N robots; not the paper scenario).  The observation grows "
+              "as 4 (N - 1), so the work per step grows as N^2.", "",
               "| N | obs dim | agent-steps/s | env-steps/s | peak traced memory [MiB] |",
               "|---|---|---|---|---|"]
     for n, fig in res["scaling"].items():

@@ -262,7 +262,6 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         self.metadata = {**type(self).metadata,
                          "render_fps": int(min(max(round(1.0 / self.dt), 1), MAX_RENDER_FPS))}
         self._zone_names = [z.name for z in scenario.zones] + [None]  # index -1 -> None
-        self._terminate_on_collision = scenario.terminate_on_collision
         if self.render_mode is not None:
             if self._renderer is not None:
                 self._renderer.close()

@@ -237,11 +237,6 @@ def turn_rates(p1, p2, p3, p4):
     return w, w1, w2
 
 
-def heading_rates(p1, p2, p3, p4):
-    """Tangent heading of a curve and its first three time derivatives from ``p', .., p''''``."""
-    return (np.arctan2(p1[..., 1], p1[..., 0]),) + turn_rates(p1, p2, p3, p4)
-
-
 class PathFrame(NamedTuple):
     """The formation frame at times ``t`` (shape ``(B,)``): the leader path's derivatives
     ``p = (p, p', p'', p''')``, each ``(B, 2)``; its unit tangent ``cos, sin`` (the frame's

@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-NO_ZONE = -1
+from formation_env import robot, zones
+
+NO_ZONE = zones.NO_ZONE
 SETTLE_THRESHOLD = 0.05  # m: formation error below which a re-formation counts as settled
 
 
@@ -86,15 +88,13 @@ def pairwise_distances(points) -> np.ndarray:
 
 
 def axle_midpoints(pose, d) -> np.ndarray:
-    """``P0 = P - d (cos theta, sin theta)``: the body centre behind each reference point."""
-    pose = np.asarray(pose, dtype=float)
-    heading = np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], -1)
-    return pose[..., :2] - d * heading
+    """The body centres behind the reference points of ``pose (..., 3)``."""
+    return robot.axle_midpoint(np.asarray(pose, dtype=float), np.asarray(d, dtype=float))
 
 
 def formation_centre(pose) -> np.ndarray:
     """Mean of the robots' reference points (eq 27): ``(T, N, >=2) -> (T, 2)``."""
-    return np.asarray(pose, dtype=float)[..., :2].mean(axis=-2)
+    return zones.formation_centre(np.asarray(pose, dtype=float)[..., :2])
 
 
 # --- time series -------------------------------------------------------------------------------

@@ -126,12 +126,6 @@ def input_matrix(theta, wheel_radius, half_axle):
 # --- The reduced model, eqs (13)-(16) ------------------------------------------------------------
 
 
-def kinematics(state, d):
-    """``dq/dt = S(q) [v, omega]`` (eqs 7, 13) for states ``(..., 5)``; returns ``(..., 3)``."""
-    theta, v, w = state[..., 2], state[..., 3], state[..., 4]
-    return np.stack(_point_velocity(np.cos(theta), np.sin(theta), v, w, d) + (w,), -1)
-
-
 def _point_velocity(c, s, v, w, d):
     """``dP/dt = v h + d w n`` (eq 7) from the heading's ``c = cos theta``, ``s = sin theta``."""
     dw = d * w

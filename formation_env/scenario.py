@@ -42,10 +42,10 @@ class Model:
     body_radius: float = 0.55 # m, disc around the axle midpoint used for collisions
     torque_limit: float = 10.0  # N m per wheel
 
-    def plant(self, **scale):
-        return make_plant(self.mass * scale.get("mass", 1.0),
-                          self.inertia * scale.get("inertia", 1.0), self.wheel_radius,
-                          self.half_axle, self.d, self.inertia_about, self.coriolis_sign)
+    def plant(self):
+        """The reduced-model coefficients of these parameters (the controller's nominal model)."""
+        return make_plant(self.mass, self.inertia, self.wheel_radius, self.half_axle, self.d,
+                          self.inertia_about, self.coriolis_sign)
 
 
 @dataclass(frozen=True)
@@ -198,7 +198,7 @@ def load_scenario(scenario: str | Path | Scenario = "paper", **overrides) -> Sce
     else:
         raw, source = _read(scenario)
     if overrides:
-        raw = _merge(raw, overrides)
+        raw = merge_overrides(raw, overrides)
         source = f"{source} (with overrides {sorted(overrides)})"
     return parse_scenario(raw, source)
 
@@ -247,15 +247,16 @@ def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
         if not Path(base).is_absolute() and (path.parent / base).exists():
             base = str(path.parent / base)
         base_raw, _ = _read(base, _depth + 1)
-        data = _merge(base_raw, data)
+        data = merge_overrides(base_raw, data)
     return data, path.name
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge_overrides(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` applied: dicts merge recursively, everything else replaces."""
     out = copy.deepcopy(base)
     for key, value in over.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+            out[key] = merge_overrides(out[key], value)
         else:
             out[key] = copy.deepcopy(value)
     return out
@@ -539,6 +540,10 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
                         disturbance=disturbance, reward=reward, initial_leader=initial_leader,
                         initial_shape=initial_shape, initial_spacing=initial_spacing,
                         terminate_on_collision=terminate, source=source)
+    if (path["type"] == "waypoints" and duration is not None
+            and duration > scenario.make_path().duration + 1e-9):
+        top.fail("duration", f"must be <= {scenario.make_path().duration:.6g} s, the time the "
+                 f"waypoint path takes (a spline has no reference past its end), got {duration}")
     if scenario.episode_time / dt > 10_000_000:
         top.fail("dt", f"{dt} s gives more than 10^7 steps over {scenario.episode_time} s")
     _check_path_visits_zones(scenario, top)
@@ -619,14 +624,16 @@ def build_path(spec: dict):
 
 
 def _check_path_visits_zones(s: Scenario, top: _Fields):
-    """Every zone must hold the formation's nominal centre at some time along the path."""
+    """Every zone must hold the formation's nominal centre at some time along the path: the
+    centroid of the robots' reference points (eq 27), each ``d`` ahead of its slot's axle."""
     path = s.make_path()
     t = np.arange(0.0, s.episode_time + s.dt, s.dt)
     p, p1 = path(t)[:2]
     heading = np.arctan2(p1[:, 1], p1[:, 0])
+    ahead = s.model.d * np.stack([np.cos(heading), np.sin(heading)], -1)
     offsets = s.zone_offsets()
     for i, z in enumerate(s.zones):
-        centre = p + formation._rot(heading, offsets[i].mean(0))
+        centre = p + ahead + formation._rot(heading, offsets[i].mean(0))
         inside = zones.zone_of(centre, np.array([z.rect]), s.control.switch_margin) == 0
         if not inside.any():
             top.fail(f"zones[{i}]", f"the path never brings the formation's centre into zone "

@@ -82,9 +82,9 @@ def choose_leader(rule, capable, specialist, positions, leader_slot_position):
 
     ``specialist``: the zone's named specialist (the paper).  ``nearest_capable``: of the robots
     whose skills include the zone's task (``capable (N,)`` bool), the one nearest to where the
-    leader must be.
+    leader must be; the specialist if no robot has the skill (a zone that only names a leader).
     """
-    if rule == "specialist":
+    if rule == "specialist" or not np.any(capable):
         return int(specialist)
     if rule == "nearest_capable":
         dist = np.linalg.norm(positions - leader_slot_position, axis=-1)

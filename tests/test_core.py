@@ -407,7 +407,6 @@ def test_disturbances_are_drawn_within_their_ranges():
 
 
 def test_disturbed_plant_degrades_the_reference_controller():
-    *_, min_sep, collided = run_paper("paper_disturbed")
     sim_nominal, *_ = run_paper()
     sim_disturbed, *_ = run_paper("paper_disturbed")
     assert (sim_disturbed.measurements()["formation_error"][0]

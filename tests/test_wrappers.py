@@ -164,7 +164,8 @@ def test_centralized_concatenates_agents():
     w = CentralizedWrapper("paper", max_cycles=3)
     obs, info = w.reset(seed=0)
     n = len(w.agents)
-    assert obs.shape == (n * (obs.shape[0] // n),) and w.action_space.shape == (2 * n,)
+    assert obs.shape == (n * w.parallel_env.unwrapped.sim.obs_size,)
+    assert w.action_space.shape == (2 * n,)
     policy = formation_env.ReferencePolicy(w.parallel_env)
     per_agent = {a: o for a, o in zip(w.agents, np.split(obs, n))}
     _, reward, term, trunc, info = w.step(np.concatenate(list(policy(per_agent).values())))

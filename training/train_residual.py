@@ -112,7 +112,9 @@ def _training_reward_wrapper():
 
         def __init__(self, venv, num_tasks, safe, w_sep):
             super().__init__(venv)
-            self.k0, self.safe, self.w_sep = 12 + num_tasks, safe, w_sep
+            from formation_env.sim import OWN  # neighbours start after own figures + tasks
+
+            self.k0, self.safe, self.w_sep = len(OWN) + num_tasks, safe, w_sep
 
         def reset(self):
             return self.venv.reset()

@@ -10,7 +10,7 @@ Episodes differ by the seeded start: with ``shuffle_robots`` (default) the robot
 skills, names and colours) are dealt to the start slots in a random order each episode, so
 which capable robot is where at a switch varies; ``start_jitter`` [m] and ``heading_jitter``
 [rad] perturb the start poses (the controller removes such offsets before the first switch).
-The scenario's specialist of a zone is its first capable robot in that order.
+A zone's specialist stays the scenario's (a named robot), whatever slot it was dealt.
 
 Action space
 ------------

@@ -26,9 +26,10 @@ feature            dim  meaning                                                 
 ``reference``      2    the reference action ``clip(tau_ref / torque_limit)``       1
 ``disturbance``    2    disturbance-observer estimate of the unmodelled wheel      2
                         torque (friction, payload, disturbance), per wheel, over
-                        ``torque_limit``: the nominal model's torque for the
-                        observed acceleration minus the applied torque of the
-                        previous step, low-pass filtered (``disturbance_filter``)
+                        ``torque_limit``: the applied torque of the previous
+                        step minus the nominal model's torque (eq 19) for the
+                        observed acceleration, low-pass filtered
+                        (``disturbance_filter``)
 ``integral``       2    leaky integral of the tracking error ``(e1, e2)`` [m s],   5
                         time constant ``integral_leak`` seconds
 =================  ===  =========================================================  =========
@@ -45,6 +46,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from formation_env import control
 from formation_env.policies import _scenario_of
 from formation_env.sim import controller_from_observation
 
@@ -140,13 +142,10 @@ class ResidualCore:
         nom, TL = self.nominal, self.torque_limit
         if "disturbance" in self.features:
             acc = (obs[:, 0:2] - self.prev_vel) / self.dt
-            tau = self.prev_applied * TL
-            r, R = nom.wheel_radius, nom.half_axle
-            force_v = (tau[:, 0] + tau[:, 1]) / r - nom.mbar_v * acc[:, 0] \
-                - nom.coriolis * self.prev_vel[:, 1] ** 2
-            force_w = R * (tau[:, 0] - tau[:, 1]) / r - nom.mbar_w * acc[:, 1]
-            est = np.stack([0.5 * r * (force_v + force_w / R),
-                            0.5 * r * (force_v - force_w / R)], -1) / TL
+            # what the nominal model (eq 19) says the observed acceleration needed
+            needed = control.feedback_linearizing_torque(acc[:, 0], acc[:, 1],
+                                                         self.prev_vel[:, 1], nom)
+            est = (self.prev_applied * TL - needed) / TL
             est = np.clip(est, -FEATURE_BOUNDS["disturbance"], FEATURE_BOUNDS["disturbance"])
             new = (1.0 - self.alpha) * self.estimate + self.alpha * est
             self.estimate = np.where(self.has_prev[:, None], new, 0.0)
