@@ -180,3 +180,18 @@ def test_residual_parallel_env_passes_the_pettingzoo_api_test():
     with pytest.warns(UserWarning, match="not used"):  # the test passes an unknown option
         parallel_api_test(env, num_cycles=60)
     assert env.state().shape == env.unwrapped.state_space.shape
+
+
+def test_zero_residual_follows_scenario_overrides_given_at_reset():
+    """The residual's reference controller takes the episode's gains, not the constructor's."""
+    env = ResidualWrapper(formation_env.parallel_env("paper"))
+    plain = formation_env.parallel_env("paper")
+    options = {"scenario": {"control": {"k": [2.0, 3.0, 1.0], "K": [2.0, 2.0]}}}
+    env.reset(seed=0, options=options)
+    obs, _ = plain.reset(seed=0, options=options)
+    policy = formation_env.ReferencePolicy(plain)
+    for _ in range(50):
+        _, _, _, _, info = env.step({a: np.zeros(2) for a in env.possible_agents})
+        obs, _, _, _, plain_info = plain.step(policy(obs))
+        for a in env.possible_agents:
+            assert info[a]["pose"] == plain_info[a]["pose"]

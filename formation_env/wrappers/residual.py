@@ -78,20 +78,25 @@ class ResidualCore:
                              f"got {disturbance_filter!r}")
         if not integral_leak > 0:
             raise ValueError(f"integral_leak: expected seconds > 0, got {integral_leak!r}")
-        self.scenario = scenario
         self.scale = float(scale)
         self.features = _check_features(features)
         self.alpha = float(disturbance_filter)
         self.leak = float(integral_leak)
         self.num_slots = int(num_slots)
+        self.set_scenario(scenario)
+        self.extra_dim = 2 * len(self.features)
+        self.feature_high = np.repeat([FEATURE_BOUNDS[f] for f in self.features], 2)
+        self.reset_state()
+
+    def set_scenario(self, scenario):
+        """Take the controller's gains, nominal model and timing from ``scenario`` (again after
+        a reset that overrode the scenario for its episode)."""
+        self.scenario = scenario
         self.dt = scenario.dt
         self.torque_limit = scenario.model.torque_limit
         self.nominal = scenario.model.plant()
         self.params = dict(num_robots=scenario.num_robots, num_tasks=len(scenario.tasks),
                            gains=scenario.control.gains, nominal=self.nominal)
-        self.extra_dim = 2 * len(self.features)
-        self.feature_high = np.repeat([FEATURE_BOUNDS[f] for f in self.features], 2)
-        self.reset_state()
 
     def reset_state(self, slots=slice(None)):
         if isinstance(slots, slice) and slots == slice(None):
@@ -203,6 +208,8 @@ class ResidualParallelEnv(BaseParallelWrapper):
     def reset(self, seed=None, options=None):
         obs, infos = self.env.reset(seed=seed, options=options)
         self.scenario = _scenario_of(self.env)
+        if self.scenario is not self.core.scenario:  # an episode with scenario overrides
+            self.core.set_scenario(self.scenario)
         self.core.reset_state()
         self._obs = self._stack(obs)
         return self._wrap_obs(self._obs), infos
