@@ -23,12 +23,12 @@ COINCIDENT = 1e-9  # m: closer than this, two reference points count as one (no 
 
 class Gains(NamedTuple):
     """Gains: ``k = (k1, k2, k3)`` of (22), ``K = diag(K1, K2)`` of (21), and ``K_a`` [1/s]
-    and ``L`` [m] of the potential (30)."""
+    and ``L`` [m] of the potential (30).  The defaults live in ``scenario.Control``."""
 
-    k: tuple[float, float, float] = (1.0, 5.0, 2.0)
-    K: tuple[float, float] = (4.0, 4.0)
-    repulsion_gain: float = 1.0
-    repulsion_range: float = 1.5
+    k: tuple[float, float, float]
+    K: tuple[float, float]
+    repulsion_gain: float
+    repulsion_range: float
 
 
 def tracking_error(q, q_ref, heading=None):

@@ -389,6 +389,9 @@ class _Fields:
 _REQUIRED = object()
 
 
+MODEL, CONTROL, DISTURBANCE = Model(), Control(), Disturbance()  # the defaults, written once
+
+
 def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
     """Validate a raw scenario mapping (as read from TOML) and build the :class:`Scenario`."""
     top = _Fields(raw, "", source)
@@ -405,16 +408,16 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
     paper = variant == "paper"
     model = Model(
         variant=variant,
-        mass=m.number("mass", 10.0, low=0.0),
-        inertia=m.number("inertia", 5.0, low=0.0),
+        mass=m.number("mass", MODEL.mass, low=0.0),
+        inertia=m.number("inertia", MODEL.inertia, low=0.0),
         inertia_about=m.string("inertia_about", "reference_point" if paper else "com",
                                ("com", "reference_point")),
         coriolis_sign=m.number("coriolis_sign", -1.0 if paper else 1.0),
-        wheel_radius=m.number("wheel_radius", 0.05, low=0.0),
-        half_axle=m.number("half_axle", 0.5, low=0.0),
-        d=m.number("d", 0.8, low=0.0),
-        body_radius=m.number("body_radius", 0.55, low=0.0),
-        torque_limit=m.number("torque_limit", 10.0, low=0.0),
+        wheel_radius=m.number("wheel_radius", MODEL.wheel_radius, low=0.0),
+        half_axle=m.number("half_axle", MODEL.half_axle, low=0.0),
+        d=m.number("d", MODEL.d, low=0.0),
+        body_radius=m.number("body_radius", MODEL.body_radius, low=0.0),
+        torque_limit=m.number("torque_limit", MODEL.torque_limit, low=0.0),
     )
     if model.coriolis_sign not in (-1.0, 1.0):
         m.fail("coriolis_sign", f"expected +1 or -1, got {model.coriolis_sign}")
@@ -427,14 +430,16 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
 
     c = top.table("control")
     control = Control(
-        k=c.vector("k", (1.0, 5.0, 2.0), 3, low=0.0, strict_low=True),
-        K=c.vector("K", (4.0, 4.0), 2, low=0.0, strict_low=True),
-        repulsion_gain=c.number("repulsion_gain", 1.0, low=0.0, strict_low=False),
-        repulsion_range=c.number("repulsion_range", 1.5, low=0.0),
-        reform_time=c.number("reform_time", 0.0, low=0.0, strict_low=False),
-        leader_rule=c.string("leader_rule", "specialist", zones.LEADER_RULES),
-        slot_assignment=c.string("slot_assignment", "exchange", zones.SLOT_RULES),
-        switch_margin=c.number("switch_margin", 0.0, low=0.0, strict_low=False),
+        k=c.vector("k", CONTROL.k, 3, low=0.0, strict_low=True),
+        K=c.vector("K", CONTROL.K, 2, low=0.0, strict_low=True),
+        repulsion_gain=c.number("repulsion_gain", CONTROL.repulsion_gain, low=0.0,
+                                strict_low=False),
+        repulsion_range=c.number("repulsion_range", CONTROL.repulsion_range, low=0.0),
+        reform_time=c.number("reform_time", CONTROL.reform_time, low=0.0, strict_low=False),
+        leader_rule=c.string("leader_rule", CONTROL.leader_rule, zones.LEADER_RULES),
+        slot_assignment=c.string("slot_assignment", CONTROL.slot_assignment, zones.SLOT_RULES),
+        switch_margin=c.number("switch_margin", CONTROL.switch_margin, low=0.0,
+                               strict_low=False),
     )
     c.done()
     if 0.0 < control.reform_time < dt:
@@ -443,12 +448,12 @@ def parse_scenario(raw: dict, source: str = "<scenario>") -> Scenario:
 
     ds = top.table("disturbance")
     disturbance = Disturbance(
-        payload=ds.interval("payload", (0.0, 0.0), low=-0.9),
-        viscous=ds.interval("viscous", (0.0, 0.0)),
-        coulomb=ds.interval("coulomb", (0.0, 0.0)),
-        torque_bias=ds.interval("torque_bias", (0.0, 0.0)),
-        torque_amplitude=ds.interval("torque_amplitude", (0.0, 0.0)),
-        torque_frequency=ds.interval("torque_frequency", (0.1, 0.5)),
+        payload=ds.interval("payload", DISTURBANCE.payload, low=-0.9),
+        viscous=ds.interval("viscous", DISTURBANCE.viscous),
+        coulomb=ds.interval("coulomb", DISTURBANCE.coulomb),
+        torque_bias=ds.interval("torque_bias", DISTURBANCE.torque_bias),
+        torque_amplitude=ds.interval("torque_amplitude", DISTURBANCE.torque_amplitude),
+        torque_frequency=ds.interval("torque_frequency", DISTURBANCE.torque_frequency),
     )
     ds.done()
     _check_friction_stiffness(model, disturbance, dt / substeps, ds)
