@@ -200,6 +200,9 @@ class Simulation:
         self._enter_start_zone(ids)
 
     def _start_formation(self, ids):
+        """The formation before the start poses exist: the zone at the leader path's start, its
+        specialist leading.  Default start poses are this formation's slots, so it must come
+        first; ``_enter_start_zone`` then confirms it from the actual centroid (eq 27)."""
         if self._start is None:  # the same for every episode: computed once
             first = zones.zone_of(self.path(0.0)[0], self.rects)
             leader = (self.specialist[first] if first != zones.NO_ZONE
