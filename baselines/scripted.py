@@ -44,9 +44,6 @@ from formation_env import metrics, plotting, zones
 from formation_env.metrics import Trajectory
 from formation_env.scenario import merge_overrides
 
-STATE_ROW = 12  # env.state() values per robot: pose, velocity, reference pose and rates
-REFERENCE_POSE = slice(5, 8)  # (x_r, y_r, theta_r) within a robot's state row
-
 
 class UsageError(Exception):
     """A bad command-line argument or scenario: reported in one line, exit status 2."""
@@ -155,17 +152,17 @@ def make_env(args, render_mode=None):
 
 
 def _sample(env, infos) -> dict:
-    """One row of the trajectory from the infos of every agent (and the env's state vector for
-    the references, which infos do not carry)."""
+    """One row of the trajectory from the infos of every agent (and the simulation's reference
+    poses, float64, which infos do not carry)."""
     names = env.possible_agents
     first = infos[names[0]]
     zone_names = [z.name for z in env.unwrapped.scenario.zones]
-    state = env.state()[: STATE_ROW * len(names)].reshape(len(names), STATE_ROW)
+    reference_pose, _ = env.unwrapped.sim.references()
     pose = np.array([infos[a]["pose"] for a in names])
     return dict(
         pose=pose,
         velocity=np.array([infos[a]["velocity"] for a in names]),
-        reference=state[:, REFERENCE_POSE].astype(float),
+        reference=reference_pose[0],
         leader=names.index(first["leader"]),
         zone=_zone_index(first["zone"], zone_names),
         active_zone=_zone_index(first["active_zone"], zone_names),
