@@ -292,27 +292,8 @@ def _umask():
     return mask
 
 
-# as in test_training.py: the paper's line at 2 m/s (10 s), every task shared by two robots
-FAST_LEADER_TOML = """
-extends = "paper"
-name = "fast_shared"
-[path]
-speed = 2.0
-[[robots]]
-name = "red"
-skills = ["survey", "sampling"]
-[[robots]]
-name = "green"
-skills = ["sampling", "manipulation"]
-[[robots]]
-name = "pink"
-skills = ["manipulation", "survey"]
-"""
-
-
-def test_leader_checkpoint_and_resume(tmp_path, capsys):
-    scenario = tmp_path / "fast_shared.toml"
-    scenario.write_text(FAST_LEADER_TOML)
+def test_leader_checkpoint_and_resume(tmp_path, capsys, fast_shared_scenario):
+    scenario = fast_shared_scenario
     out = tmp_path / "leader"
     common = ["--scenario", str(scenario), "--n-steps", "4", "--batch-size", "4",
               "--num-envs", "1", "--no-subproc", "--eval-episodes", "0", "--out-dir", str(out),

@@ -60,27 +60,8 @@ def test_residual_checkpoint_resume_and_evaluate(tmp_path):
         assert row["steps"] == 60 and np.isfinite(row["formation_error"])
 
 
-# The paper's line through zones A, B, C at 2 m/s (10 s), every task shared by two robots.
-FAST_LEADER_TOML = """
-extends = "paper"
-name = "fast_shared"
-[path]
-speed = 2.0
-[[robots]]
-name = "red"
-skills = ["survey", "sampling"]
-[[robots]]
-name = "green"
-skills = ["sampling", "manipulation"]
-[[robots]]
-name = "pink"
-skills = ["manipulation", "survey"]
-"""
-
-
-def test_leader_training_and_evaluate(tmp_path):
-    scenario = tmp_path / "fast_shared.toml"
-    scenario.write_text(FAST_LEADER_TOML)
+def test_leader_training_and_evaluate(tmp_path, fast_shared_scenario):
+    scenario = fast_shared_scenario
     out = tmp_path / "leader"
     model = train_leader.main(["--scenario", str(scenario), "--total-timesteps", "8",
                                "--n-steps", "4", "--batch-size", "4", "--num-envs", "1",

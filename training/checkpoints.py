@@ -182,17 +182,23 @@ def save_model_dir(directory, model, config: dict, vecnormalize=None) -> dict:
 # --- reading -------------------------------------------------------------------------------------
 
 
+def read_bytes(path: Path) -> bytes:
+    """The bytes of ``path``, or a :class:`CheckpointError` naming it."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such file") from None
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot read: {e}") from e
+
+
 def read_json(path) -> dict:
     """A JSON object from ``path``, or a :class:`CheckpointError` naming it."""
     path = Path(path)
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise CheckpointError(f"{path}: no such file") from None
+        text = read_bytes(path).decode()
     except UnicodeDecodeError as e:
         raise CheckpointError(f"{path}: not UTF-8 text (corrupted?): {e}") from e
-    except OSError as e:
-        raise CheckpointError(f"{path}: cannot read: {e}") from e
     if not text.strip():
         raise CheckpointError(f"{path}: empty file (truncated?)")
     try:
@@ -300,12 +306,7 @@ def load_vecnormalize(path, venv=None, record=None, recorded_in=None):
     path = Path(path)
     if record is not None:
         verify_file(path, record, recorded_in)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise CheckpointError(f"{path}: no such file") from None
-    except OSError as e:
-        raise CheckpointError(f"{path}: cannot read: {e}") from e
+    data = read_bytes(path)
     if not data:
         raise CheckpointError(f"{path}: empty file (truncated VecNormalize statistics)")
     try:
