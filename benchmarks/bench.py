@@ -78,7 +78,9 @@ def scaled_scenario(n: int, shape: str = "wedge"):
     centre = float(offsets[:, 0].mean())  # the centre's x when the leader is at the origin
     wide = 10.0 * (1.0 + float(np.abs(offsets).max()))
     robots = [dict(name=f"robot_{i}", skills=[tasks[i % 3]]) for i in range(n)]
-    edges = (centre - wide, centre + 10.0, centre + 20.0, centre + 40.0 + wide)
+    # whole metres, so that x + width of one zone is exactly the next zone's x
+    edges = [float(round(e)) for e in (centre - wide, centre + 10.0, centre + 20.0,
+                                       centre + 40.0 + wide)]
     zones = [dict(name=name, x=edges[k], y=-wide, width=edges[k + 1] - edges[k],
                   height=2 * wide, task=tasks[k], shape=shape)
              for k, name in enumerate("ABC")]

@@ -113,8 +113,8 @@ Episode end
 
 Arguments
 ---------
-``parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides)`` and
-``env(...)`` (AEC) take:
+``parallel_env(scenario="paper", render_mode=None, max_cycles=None, backend=None,
+**overrides)`` and ``env(...)`` (AEC) take:
 
 * ``scenario``: a built-in name (``formation_env.builtin_scenarios()``), a path to a TOML/YAML
   file, or a :class:`formation_env.Scenario`.
@@ -123,6 +123,9 @@ Arguments
   a frame is first drawn.
 * ``max_cycles``: steps before truncation; ``None`` means ``scenario.max_steps``, the length of
   the path, so by default episodes end by termination.
+* ``backend``: ``"auto"`` (numba's compiled step when the ``fast`` extra is installed, else
+  numpy), ``"numpy"`` or ``"numba"``; ``None`` reads ``FORMATION_ENV_BACKEND``, else ``"auto"``.
+  Both give the same numbers bit for bit (``formation_env/kernels.py``); numba is faster.
 * ``**overrides``: scenario keys to replace, e.g. ``dt=0.02`` or
   ``control={"reform_time": 2.0}`` (see :func:`formation_env.load_scenario`).
 
@@ -213,8 +216,9 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         "is_parallelizable": True,
     }
 
-    def __init__(self, scenario="paper", render_mode=None, max_cycles=None, **overrides):
-        EzPickle.__init__(self, scenario, render_mode, max_cycles, **overrides)
+    def __init__(self, scenario="paper", render_mode=None, max_cycles=None, backend=None,
+                 **overrides):
+        EzPickle.__init__(self, scenario, render_mode, max_cycles, backend, **overrides)
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode: expected None or one of {list(RENDER_MODES)}, "
                              f"got {render_mode!r}")
@@ -225,6 +229,8 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
                              f"got {max_cycles!r}")
         self.render_mode = render_mode
         self._max_cycles_arg = None if max_cycles is None else int(max_cycles)
+        simulation.choose_backend(backend)  # a bad value is refused before any work
+        self._backend = backend
         self._base_scenario = load_scenario(scenario, **overrides)
         self._renderer = None
         self._last_override = None  # (overrides, scenario) of the last reset that gave some
@@ -251,7 +257,7 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         """(Re)create the simulation for ``scenario`` and everything derived from it."""
         old = getattr(self, "sim", None)
         self.scenario = scenario
-        self.sim = simulation.Simulation(scenario, 1)
+        self.sim = simulation.Simulation(scenario, 1, self._backend)
         if old is not None:  # keep the episode generator running across a scenario change
             self.sim.np_random = old.np_random
         self.num_robots = scenario.num_robots
@@ -393,12 +399,10 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         action = self._check_actions(actions)
         sim = self.sim
         events = sim.step(action[None] * self.torque_limit)
-        snap = sim.snapshot()  # shared by the measurements and the observations
-        m = sim.measurements(snap)
-        rewards = dict(zip(self.possible_agents, sim.rewards(m, action[None])[0].tolist(),
-                           strict=True))
+        obs, m, rewards = sim.evaluate(action[None])
+        rewards = dict(zip(self.possible_agents, rewards[0].tolist(), strict=True))
         terminated, truncated = (bool(x[0]) for x in sim.episode_end(m, self.max_cycles))
-        obs = self._observations(snap)
+        obs = dict(zip(self.possible_agents, obs[0], strict=True))
         infos = self._infos(m, events)
         terminations = dict.fromkeys(self.possible_agents, terminated)
         truncations = dict.fromkeys(self.possible_agents, truncated)
@@ -542,10 +546,11 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
                 trail.extend(points)
 
 
-def parallel_env(scenario="paper", render_mode=None, max_cycles=None, **overrides):
+def parallel_env(scenario="paper", render_mode=None, max_cycles=None, backend=None,
+                 **overrides):
     """The formation env as a PettingZoo ``ParallelEnv`` (see the module docstring)."""
     return FormationParallelEnv(scenario, render_mode=render_mode, max_cycles=max_cycles,
-                                **overrides)
+                                backend=backend, **overrides)
 
 
 class FormationAECEnv(parallel_to_aec_wrapper):
@@ -565,11 +570,12 @@ class FormationAECEnv(parallel_to_aec_wrapper):
         super().step(action)
 
 
-def env(scenario="paper", render_mode=None, max_cycles=None, **overrides):
+def env(scenario="paper", render_mode=None, max_cycles=None, backend=None, **overrides):
     """The AEC version: :class:`FormationAECEnv` (``parallel_to_aec`` of :func:`parallel_env`,
     checking each action as it is given) in PettingZoo's ``OrderEnforcingWrapper``."""
     return OrderEnforcingWrapper(FormationAECEnv(parallel_env(
-        scenario, render_mode=render_mode, max_cycles=max_cycles, **overrides)))
+        scenario, render_mode=render_mode, max_cycles=max_cycles, backend=backend,
+        **overrides)))
 
 
 raw_env = FormationParallelEnv

@@ -302,7 +302,8 @@ def slot_curve(frame: PathFrame, offsets):
         o,
         w * Jo + o1,
         -(w**2) * o + 2 * w * Jo1 + w1 * Jo + o2,
-        -(w**3) * Jo - 3 * w**2 * o1 - 3 * w * w1 * o + 3 * w * Jo2 + 3 * w1 * Jo1 + w2 * Jo + o3,
+        -(w * w * w) * Jo - 3 * w**2 * o1 - 3 * w * w1 * o + 3 * w * Jo2 + 3 * w1 * Jo1 + w2 * Jo
+        + o3,  # w * w * w, not w**3: numpy's power differs from libm's pow (see kernels.py)
     )
     return tuple(p + _rotate(c, s, v) for p, v in zip((p0, p1, p2, p3), local, strict=True))
 

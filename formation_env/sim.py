@@ -10,6 +10,7 @@ only at reset to draw that episode's disturbances, so a batch equals separate ru
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -18,6 +19,16 @@ from gymnasium.utils import seeding
 from formation_env import control, formation, robot, zones
 from formation_env.robot import Plant
 from formation_env.scenario import Scenario, load_scenario
+
+try:
+    from formation_env import kernels
+except ModuleNotFoundError as exc:  # numba is optional (the ``fast`` extra)
+    if exc.name not in ("numba", "llvmlite"):
+        raise
+    kernels = None
+
+BACKENDS = ("auto", "numpy", "numba")
+BACKEND_VARIABLE = "FORMATION_ENV_BACKEND"  # the default backend, "auto" when unset
 
 # Observation layout per robot, in its own body frame (see env.py for the documented table).
 OWN = ("v", "omega", "e1", "e2", "sin_e3", "cos_e3", "v_r", "omega_r", "dv_r", "domega_r",
@@ -92,6 +103,31 @@ class Snapshot(NamedTuple):
         return self.motion[..., 2:]
 
 
+# the keys of Simulation.measurements, in the order kernels.evaluate returns them
+MEASUREMENTS = ("separations", "min_separation", "body_gap", "collision", "robot_collision",
+                "tracking_error", "formation_error", "intrusion", "task_led", "path_complete")
+
+
+def choose_backend(backend: str | None = None, num_robots: int = 1) -> str:
+    """``"numba"`` or ``"numpy"`` for a requested ``backend`` (``None``: the environment
+    variable ``FORMATION_ENV_BACKEND``, else ``"auto"``: numba when it is installed and the
+    kernels take ``num_robots``)."""
+    name = "backend"
+    if backend is None:
+        name, backend = BACKEND_VARIABLE, os.environ.get(BACKEND_VARIABLE) or "auto"
+    if backend not in BACKENDS:
+        raise ValueError(f"{name}: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "numba":
+        if kernels is None:
+            raise ValueError(f"{name}: 'numba' needs the numba package "
+                             f"(pip install 'formation-env[fast]')")
+        if num_robots > kernels.MAX_ROBOTS:
+            raise ValueError(f"{name}: 'numba' takes at most {kernels.MAX_ROBOTS} robots, the "
+                             f"scenario has {num_robots}; use 'numpy' or 'auto'")
+    usable = kernels is not None and num_robots <= kernels.MAX_ROBOTS
+    return "numba" if backend != "numpy" and usable else "numpy"
+
+
 FRAME_TABLE_LIMIT = 1 << 20  # steps; beyond this the path is evaluated directly, not tabulated
 
 
@@ -105,11 +141,13 @@ class Simulation:
     coefficients and disturbance parameters drawn at reset.
     """
 
-    def __init__(self, scenario: Scenario | str = "paper", num_envs: int = 1):
+    def __init__(self, scenario: Scenario | str = "paper", num_envs: int = 1,
+                 backend: str | None = None):
         if not isinstance(scenario, Scenario):
             scenario = load_scenario(scenario)
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs: expected a positive integer, got {num_envs!r}")
+        self.backend = choose_backend(backend, scenario.num_robots)
         s = self.scenario = scenario
         self.num_envs, self.num_robots = B, N = int(num_envs), s.num_robots
         self.dt, self.substeps = s.dt, s.substeps
@@ -147,6 +185,13 @@ class Simulation:
         self._env_index = np.arange(B)
         self._task_led = np.concatenate([self.capable, np.zeros((1, N), bool)])  # [zone, leader]
         self._path_end = self.episode_time - 1e-9
+        # the kernels' constants (kernels.py), as the numpy code computes them
+        self._kernel_zones = tuple(np.concatenate(b, -1).T.copy()  # (4, Z) each
+                                   for b in (self._zone_bounds, self._switch_bounds))
+        w = s.reward
+        self._reward_weights = np.array([w.tracking, w.formation, w.separation, w.collision,
+                                         w.effort, w.task], dtype=float)
+        self._no_rates = np.zeros((1, 1, 2))
 
         self.state = np.zeros((B, N, robot.STATE_DIM))
         self.time = np.zeros(B)
@@ -166,6 +211,11 @@ class Simulation:
         self.disturbance = np.zeros((B, N, 4, 2))  # bias, amplitude, frequency [Hz], phase
         self.np_random = [None] * B
         self._plant_terms = dict(friction_on=False, coriolis_on=bool(self.plant.coriolis.any()))
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        if self.backend == "numba" and kernels is None:  # unpickled where numba is missing
+            self.backend = "numpy"
 
     # --- reset -----------------------------------------------------------------------------------
 
@@ -262,17 +312,21 @@ class Simulation:
                                          self.scenario.control.reform_time)
 
     def path_frame(self, ids=slice(None)) -> formation.PathFrame:
-        """The leader path's frame at the envs' current times.  Time is ``steps * dt``, so the
-        frame comes from a table over step indices, filled on demand with the very numbers
-        :func:`formation.path_frame` gives at those times."""
+        """The leader path's frame at the envs' current times."""
+        return formation.PathFrame.unpacked(self._frame_rows(ids))
+
+    def _frame_rows(self, ids=slice(None)):
+        """:meth:`path_frame` packed.  Time is ``steps * dt``, so the frame comes from a table
+        over step indices, filled on demand with the very numbers :func:`formation.path_frame`
+        gives at those times."""
         steps = self.steps[ids]
         last = int(steps.max()) if steps.size else 0
         if last >= FRAME_TABLE_LIMIT:
-            return formation.path_frame(self.path, self.time[ids])
+            return formation.path_frame(self.path, self.time[ids]).packed()
         if self._frames is None or last >= len(self._frames):
             count = min(max(2 * last + 2, self.scenario.max_steps + 2), FRAME_TABLE_LIMIT)
             self._frames = formation.path_frame(self.path, np.arange(count) * self.dt).packed()
-        return formation.PathFrame.unpacked(self._frames[steps])
+        return self._frames[steps]
 
     def reference_state(self, ids=slice(None)) -> formation.References:
         """Every robot's reference now (pose, rates, heading's cos and sin), eqs (23-26)."""
@@ -362,22 +416,42 @@ class Simulation:
 
         The plant saturates them at ``torque_limit``, then adds the disturbance torque.
         """
-        applied = np.minimum(np.maximum(torque, -self.torque_limit), self.torque_limit)  # clip
-        if self._disturbed:
-            applied = applied + self.disturbance_torque()
-        self.state = robot.rk4_step(self.state, applied, self.plant, self.dt, self.substeps,
-                                    **self._plant_terms)
-        self.steps += 1
-        self.time = self.steps * self.dt
-        return self._update_zones()
+        if self.backend == "numba" and not self._plant_terms["friction_on"]:  # tanh: numpy's
+            p, (bounds, switch_bounds) = self.plant, self._kernel_zones
+            self.state, self.time, self.current_zone, now, entered = kernels.advance(
+                self.state, self._kernel_array(torque, 2), self.torque_limit, self.disturbance,
+                self.time, self._disturbed, p.mbar_v, p.mbar_w, p.coriolis,
+                self._plant_terms["coriolis_on"], float(p.wheel_radius), float(p.half_axle),
+                float(p.d), self.dt, self.substeps, self.steps, bounds, switch_bounds,
+                bool(self.scenario.control.switch_margin), self.active_zone)
+        else:
+            applied = np.minimum(np.maximum(torque, -self.torque_limit), self.torque_limit)
+            if self._disturbed:
+                applied = applied + self.disturbance_torque()
+            self.state = robot.rk4_step(self.state, applied, self.plant, self.dt, self.substeps,
+                                        **self._plant_terms)
+            self.steps += 1
+            self.time = self.steps * self.dt
+            now = self._update_zones()
+            entered = (now != zones.NO_ZONE) & (now != self.active_zone)
+        return [self._switch(int(b), int(now[b])) for b in np.flatnonzero(entered)]
 
     def _update_zones(self):
+        """Set ``current_zone`` from the formation centres; return the zones that count for a
+        switch (``current_zone``, or the zones shrunk by ``switch_margin``)."""
         centre = zones.formation_centre(self.state[..., :2])
         self.current_zone = zones.zone_index(centre, *self._zone_bounds)
-        now = (zones.zone_index(centre, *self._switch_bounds)
-               if self.scenario.control.switch_margin else self.current_zone)
-        entered = np.flatnonzero((now != zones.NO_ZONE) & (now != self.active_zone))
-        return [self._switch(int(b), int(now[b])) for b in entered]
+        if self.scenario.control.switch_margin:
+            return zones.zone_index(centre, *self._switch_bounds)
+        return self.current_zone
+
+    def _kernel_array(self, values, width):
+        """``values`` as the kernels take them: C-contiguous float64 ``(B, N, width)``."""
+        shape = (self.num_envs, self.num_robots, width)
+        if (type(values) is np.ndarray and values.dtype == np.float64 and values.shape == shape
+                and values.flags.c_contiguous):
+            return values
+        return np.ascontiguousarray(np.broadcast_to(values, shape), dtype=np.float64)
 
     def _switch(self, b, zone):
         """The centre of env ``b`` entered ``zone``: its leader takes over, the group re-forms."""
@@ -481,6 +555,27 @@ class Simulation:
         weights = np.concatenate([pair_values, pair_values], -1).ravel()
         B, N = self.num_envs, self.num_robots
         return np.bincount(self._pair_bins, weights, minlength=B * N).reshape(B, N)
+
+    def evaluate(self, action):
+        """What a step hands back, for every environment: ``(observations, measurements,
+        rewards)``, which are :meth:`observations`, :meth:`measurements` and
+        :meth:`rewards` ``(m, action)`` of one :meth:`snapshot`, computed in one pass by the
+        numba backend (bit for bit the same numbers)."""
+        if self.backend == "numpy":
+            snap = self.snapshot()
+            m = self.measurements(snap)
+            return self.observations(snap), m, self.rewards(m, action)
+        offsets, *rates = self.slot_offsets()
+        has_rates = rates[0] is not None
+        rates = rates if has_rates else [self._no_rates] * 3
+        rows = self._frame_rows()
+        obs, rewards, *values = kernels.evaluate(
+            self.state, rows, rows.shape[-1] > 10, offsets, *rates, has_rates, self.d,
+            self.leader, self.active_zone, self._zone_flags, self._task_led,
+            self.observation_high, self.obs_size, 2 * self.scenario.model.body_radius,
+            self.gains.repulsion_range, self.time, self._path_end,
+            self._kernel_array(action, 2), self._reward_weights)
+        return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
 
     def rewards(self, m, action):
         """Per-robot reward ``(B, N)`` from measurements ``m`` and normalised actions."""

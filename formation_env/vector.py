@@ -2,8 +2,8 @@
 
 Two views of :class:`formation_env.sim.Simulation` with ``B > 1``; like ``env.py`` they only
 translate, and every number (observations, rewards, episode ends) comes from the same ``sim.py``
-calls (``snapshot``, ``observations``, ``measurements``, ``rewards``, ``episode_end``), so for the
-same seeds they give, bit for bit, what ``B`` separate ``formation_env.parallel_env`` give.
+calls (``step``, ``evaluate``, ``episode_end``), so for the same seeds they give, bit for bit,
+what ``B`` separate ``formation_env.parallel_env`` give.
 
 .. code-block:: python
 
@@ -72,12 +72,13 @@ Attributes (``get_attr``/``set_attr``/``env_method``) are those of the one under
 Arguments
 ---------
 ``BatchedFormationEnv(scenario="paper", num_envs=8, max_cycles=None, action_fn=None,
-**overrides)``, ``FormationVecEnv(...)`` (the same plus ``seed=None``) and
+backend=None, **overrides)``, ``FormationVecEnv(...)`` (the same plus ``seed=None``) and
 ``make_sb3_vec_env(scenario="paper", num_envs=8, seed=0, max_cycles=None, action_fn=None,
-**overrides)``: ``scenario`` a built-in name, a TOML/YAML path or a :class:`Scenario`;
-``num_envs`` the number ``B`` of environments (the SB3 env has ``B * N`` slots); ``max_cycles``
-steps before truncation (``None``: ``scenario.max_steps``); ``**overrides`` scenario keys, as in
-:func:`formation_env.load_scenario`.
+backend=None, **overrides)``: ``scenario`` a built-in name, a TOML/YAML path or a
+:class:`Scenario`; ``num_envs`` the number ``B`` of environments (the SB3 env has ``B * N``
+slots); ``max_cycles`` steps before truncation (``None``: ``scenario.max_steps``); ``backend``
+``"auto"``, ``"numpy"`` or ``"numba"`` as in ``env.py`` (the same numbers, bit for bit);
+``**overrides`` scenario keys, as in :func:`formation_env.load_scenario`.
 
 Version history
 ---------------
@@ -106,7 +107,7 @@ class BatchedFormationEnv:
 
     def __init__(self, scenario: str | Scenario = "paper", num_envs: int = 8,
                  max_cycles: int | None = None, action_fn: ActionFn | None = None,
-                 **overrides):
+                 backend: str | None = None, **overrides):
         if (isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer))
                 or num_envs < 1):
             raise ValueError(f"num_envs: expected a positive integer, got {num_envs!r}")
@@ -119,7 +120,7 @@ class BatchedFormationEnv:
             raise ValueError(f"action_fn: expected None or a callable (obs, actions) -> actions, "
                              f"got {type(action_fn).__name__}")
         self.scenario = load_scenario(scenario, **overrides)
-        self.sim = simulation.Simulation(self.scenario, int(num_envs))
+        self.sim = simulation.Simulation(self.scenario, int(num_envs), backend)
         self.num_envs, self.num_robots = self.sim.num_envs, self.sim.num_robots
         self.max_cycles = self.scenario.max_steps if max_cycles is None else int(max_cycles)
         self.action_fn = action_fn
@@ -164,11 +165,8 @@ class BatchedFormationEnv:
         np.maximum(action, -1.0, out=action)
         sim = self.sim
         events = sim.step(action * self.torque_limit)
-        snap = sim.snapshot()
-        m = sim.measurements(snap)
-        rewards = sim.rewards(m, action)
+        obs, m, rewards = sim.evaluate(action)
         terminated, truncated = sim.episode_end(m, self.max_cycles)
-        obs = sim.observations(snap)
         infos = self._infos(m, events)
         done = terminated | truncated
         infos["final_obs"], infos["_final_obs"] = obs, done
@@ -283,9 +281,9 @@ def _vec_env_class():
         """SB3 ``VecEnv`` with one slot per (environment, robot) (see the module docstring)."""
 
         def __init__(self, scenario="paper", num_envs=8, seed=None, max_cycles=None,
-                     action_fn=None, **overrides):
+                     action_fn=None, backend=None, **overrides):
             self.batched = BatchedFormationEnv(scenario, num_envs, max_cycles, action_fn,
-                                               **overrides)
+                                               backend, **overrides)
             b = self.batched
             self.scenario, self.sim = b.scenario, b.sim
             self.num_robots, self.obs_dim = b.num_robots, b.obs_dim
@@ -398,9 +396,9 @@ def __getattr__(name):  # FormationVecEnv is built on first use, so SB3 stays op
 
 def make_sb3_vec_env(scenario="paper", num_envs: int = 8, seed: int | None = 0,
                      max_cycles: int | None = None, action_fn: ActionFn | None = None,
-                     **overrides):
+                     backend: str | None = None, **overrides):
     """An SB3 ``VecEnv`` of ``num_envs * N`` robot slots (see the module docstring); the first
     ``reset()`` seeds environment ``b`` with ``seed + b`` (``seed=None``: unseeded)."""
     cls = __getattr__("FormationVecEnv")
     return cls(scenario, num_envs, seed=seed, max_cycles=max_cycles, action_fn=action_fn,
-               **overrides)
+               backend=backend, **overrides)
