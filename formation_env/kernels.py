@@ -73,16 +73,18 @@ def _zone_of(cx, cy, bounds):
 
 
 @_jit
-def advance(state, torque, torque_limit, disturbance, time, disturbed, mbar_v, mbar_w,
-            coriolis, coriolis_on, wheel_radius, half_axle, d, dt, substeps, steps,
-            zone_bounds, switch_bounds, use_margin, active_zone):
+def advance(state, heading, torque, time, steps, active_zone, mbar_v, mbar_w, coriolis,
+            coriolis_on, disturbance, disturbed, torque_limit, wheel_radius, half_axle, d, dt,
+            substeps, zone_bounds, switch_bounds, use_margin):
     """:meth:`Simulation.step` without friction, then the zone tests of ``_update_zones``.
 
-    Returns the new ``state (B, N, 5)`` and ``time (B,)``, the zone of each formation centre,
+    ``heading``: the memo of :func:`_cos_sin`.  Returns the new ``state (B, N, 5)`` and
+    ``time (B,)``, the zone of each formation centre,
     the zone that counts for a switch (``switch_bounds`` if ``use_margin``) and whether that is
     a new zone ``(B,)``; increments ``steps`` in place.
     """
     B, N = state.shape[0], state.shape[1]
+    memo = heading.reshape(3, B * N)
     out = np.empty_like(state)
     new_time = np.empty(B)
     current, switch_zone = np.empty(B, np.int64), np.empty(B, np.int64)
@@ -109,21 +111,28 @@ def advance(state, torque, torque_limit, disturbance, time, disturbed, mbar_v, m
             px, py, th, v, w = (state[b, i, 0], state[b, i, 1], state[b, i, 2], state[b, i, 3],
                                 state[b, i, 4])
             # robot.rk4_step: classical RK4 on (x, y, theta, v, omega)
-            for _ in range(substeps):
-                k1 = _derivative(th, v, w, force_v, accel_w, mv, cor, coriolis_on, d)
-                k2 = _derivative(th + 0.5 * h * k1[2], v + 0.5 * h * k1[3],
+            for sub in range(substeps):
+                first = sub == 0  # the memo holds the state's own heading
+                c, s = _cos_sin(memo, b * N + i, th) if first else (math.cos(th), math.sin(th))
+                k1 = _derivative(c, s, v, w, force_v, accel_w, mv, cor, coriolis_on, d)
+                t2 = th + 0.5 * h * k1[2]
+                k2 = _derivative(math.cos(t2), math.sin(t2), v + 0.5 * h * k1[3],
                                  w + 0.5 * h * k1[4], force_v, accel_w, mv, cor, coriolis_on, d)
-                k3 = _derivative(th + 0.5 * h * k2[2], v + 0.5 * h * k2[3],
+                t3 = th + 0.5 * h * k2[2]
+                k3 = _derivative(math.cos(t3), math.sin(t3), v + 0.5 * h * k2[3],
                                  w + 0.5 * h * k2[4], force_v, accel_w, mv, cor, coriolis_on, d)
-                k4 = _derivative(th + h * k3[2], v + h * k3[3], w + h * k3[4], force_v,
-                                 accel_w, mv, cor, coriolis_on, d)
+                t4 = th + h * k3[2]
+                k4 = _derivative(math.cos(t4), math.sin(t4), v + h * k3[3], w + h * k3[4],
+                                 force_v, accel_w, mv, cor, coriolis_on, d)
                 px = px + (h / 6.0) * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
                 py = py + (h / 6.0) * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
                 th = th + (h / 6.0) * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
                 v = v + (h / 6.0) * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
                 w = w + (h / 6.0) * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+            th = _wrap_angle(th)
+            _cos_sin(memo, b * N + i, th)  # for evaluate and the next step
+            out[b, i, 2] = th
             out[b, i, 0], out[b, i, 1], out[b, i, 3], out[b, i, 4] = px, py, v, w
-            out[b, i, 2] = np.pi - np.mod(np.pi - th, 2.0 * np.pi)  # robot.wrap_angle
             xs[i], ys[i] = px, py
         steps[b] += 1
         new_time[b] = steps[b] * dt
@@ -137,9 +146,17 @@ def advance(state, torque, torque_limit, disturbance, time, disturbed, mbar_v, m
 
 
 @_jit
-def _derivative(th, v, w, force_v, accel_w, mbar_v, coriolis, coriolis_on, d):
-    """robot._rk4_derivative of one robot: ``(dx, dy, dtheta, dv, domega)`` (eqs 7, 14)."""
-    c, s = math.cos(th), math.sin(th)
+def _wrap_angle(th):
+    """robot.wrap_angle: ``pi - mod(pi - th, 2 pi)``; the ``mod`` (a slow call) is skipped
+    where it returns its argument (numpy's ``fmod``-based remainder of ``0 < x < 2 pi``)."""
+    x = np.pi - th
+    return np.pi - (x if 0.0 < x < 2.0 * np.pi else np.mod(x, 2.0 * np.pi))
+
+
+@_jit
+def _derivative(c, s, v, w, force_v, accel_w, mbar_v, coriolis, coriolis_on, d):
+    """robot._rk4_derivative of one robot at heading ``(c, s) = (cos, sin)``: ``(dx, dy,
+    dtheta, dv, domega)`` (eqs 7, 14)."""
     dw = d * w
     if coriolis_on:
         accel_v = (force_v - coriolis * w * w) / mbar_v
@@ -149,19 +166,50 @@ def _derivative(th, v, w, force_v, accel_w, mbar_v, coriolis, coriolis_on, d):
 
 
 @_jit
-def evaluate(state, frame, curved, offsets, rate1, rate2, rate3, has_rates, d, leader, active_zone,
-             zone_flags, task_led_table, observation_high, obs_size, body_gap, reach, time,
-             path_end, action, weights):
+def _unicycle(x1, y1, x2, y2, x3, y3, general):
+    """formation.unicycle_reference (eqs 24-26, erratum 8) from a slot curve's derivatives 1..3
+    (``general = False``: constant velocity): ``(v_r, w_r, dv_r, dw_r)`` and the heading's
+    ``(cos, sin)``."""
+    dot11 = x1 * x1 + y1 * y1
+    speed2 = _MIN_SPEED2 if dot11 < _MIN_SPEED2 else dot11  # np.maximum
+    speed = math.sqrt(speed2)
+    w_r = dv_r = dw_r = 0.0
+    if general:
+        cross12 = x1 * y2 - y1 * x2
+        dot12 = x1 * x2 + y1 * y2
+        w_r = cross12 / speed2
+        dv_r = dot12 / speed
+        dw_r = (x1 * y3 - y1 * x3) / speed2 - 2 * cross12 * dot12 / (speed2 * speed2)
+    norm = speed if dot11 == speed2 else math.sqrt(dot11)  # formation.unit_tangent
+    safe = norm if norm > 0.0 else 1.0
+    return speed, w_r, dv_r, dw_r, (x1 / safe if norm > 0.0 else 1.0), y1 / safe
+
+
+@_jit
+def _cos_sin(memo, r, th):
+    """``(cos th, sin th)`` of robot ``r`` (``b * N + i``), remembered in ``memo (3, B * N)``
+    rows ``(theta, cos, sin)``: a step's end, the evaluation after it and the next step's first
+    RK4 stage need the same ones (keyed by the exact angle, so the memo cannot go stale)."""
+    if memo[0, r] != th:
+        memo[0, r], memo[1, r], memo[2, r] = th, math.cos(th), math.sin(th)
+    return memo[1, r], memo[2, r]
+
+
+@_jit
+def evaluate(state, heading, frame, offsets, rate1, rate2, rate3, has_rates, leader,
+             active_zone, time, action, d, zone_flags, task_led_table, observation_high, obs_size,
+             body_gap, reach, path_end, weights):
     """:meth:`Simulation.snapshot`, ``observations``, ``measurements`` and ``rewards`` at once.
 
-    ``frame (B, 10 | 13)``: the packed :class:`formation.PathFrame` rows (``curved``: with the
-    turn rates); ``offsets (B, N, 2)`` and, if ``has_rates``, their rates ``rate1..3 (B, N, 2)``;
-    ``weights``: the reward weights ``(tracking, formation, separation, collision, effort,
-    task)``.  Returns the observations ``(B, N, obs_size)`` float32 (clipped) and the arrays of
-    ``measurements`` and ``rewards`` (see :func:`formation_env.sim.Simulation.evaluate`).
+    ``frame (B, 10 | 13)``: the packed :class:`formation.PathFrame` rows (13 on a curved path:
+    with the turn rates); ``offsets (B, N, 2)`` and, if ``has_rates``, their rates ``rate1``,
+    ``rate2``, ``rate3 (B, N, 2)``; ``weights``: the reward weights ``(tracking, formation,
+    separation, collision, effort, task)``.  Returns the observations ``(B, N, obs_size)``
+    float32 (clipped), the rewards and the arrays of ``measurements`` (``sim.MEASUREMENTS``).
     """
     B, N = state.shape[0], state.shape[1]
     P = N * (N - 1) // 2
+    memo = heading.reshape(3, B * N)
     obs = np.empty((B, N, obs_size), np.float32)
     separations, gaps = np.empty((B, P)), np.empty((B, P))
     min_separation = np.empty(B)
@@ -175,11 +223,13 @@ def evaluate(state, frame, curved, offsets, rate1, rate2, rate3, has_rates, d, l
     # per-robot scratch of one environment
     c, s, vx, vy = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
     pose_x, pose_y, shape_sq, intr = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
-    err_x, err_y = np.empty(N), np.empty(N)
+    err_x, err_y, px, py = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+    body_x, body_y, depth2 = np.empty(N), np.empty(N), np.empty(P)
     low = -observation_high
     zone_rows = zone_flags.shape[0]
     n_flags = zone_flags.shape[2]
     own = 11 + n_flags
+    curved = frame.shape[1] > 10
     general = curved or has_rates
     w_track, w_form, w_sep, w_coll, w_eff, w_task = (weights[0], weights[1], weights[2],
                                                      weights[3], weights[4], weights[5])
@@ -190,6 +240,8 @@ def evaluate(state, frame, curved, offsets, rate1, rate2, rate3, has_rates, d, l
         lead = leader[b]
         zone = active_zone[b] if active_zone[b] >= 0 else zone_rows - 1
         obs_b = obs[b]
+        if not general:  # a rigid motion at the path's velocity: one reference speed for all
+            speed, w_r, dv_r, dw_r, rc, rs = _unicycle(row[2], row[3], 0.0, 0.0, 0.0, 0.0, False)
         for i in range(N):
             # formation.slot_curve (eq 23): the slot's curve derivatives c0..c3
             ox, oy = offsets[b, i, 0], offsets[b, i, 1]
@@ -214,69 +266,51 @@ def evaluate(state, frame, curved, offsets, rate1, rate2, rate3, has_rates, d, l
                 x1, y1 = row[2] + (fc * l1x - fs * l1y), row[3] + (fc * l1y + fs * l1x)
                 x2, y2 = row[4] + (fc * l2x - fs * l2y), row[5] + (fc * l2y + fs * l2x)
                 x3, y3 = row[6] + (fc * l3x - fs * l3y), row[7] + (fc * l3y + fs * l3x)
-            else:
-                x1, y1 = row[2], row[3]
-                x2 = y2 = x3 = y3 = 0.0
-            # formation.unicycle_reference: rates and reference point (eqs 24-26, erratum 8)
-            dot11 = x1 * x1 + y1 * y1
-            speed2 = _MIN_SPEED2 if dot11 < _MIN_SPEED2 else dot11  # np.maximum
-            speed = math.sqrt(speed2)
-            if general:
-                cross12 = x1 * y2 - y1 * x2
-                dot12 = x1 * x2 + y1 * y2
-                w_r = cross12 / speed2
-                dv_r = dot12 / speed
-                dw_r = (x1 * y3 - y1 * x3) / speed2 - 2 * cross12 * dot12 / (speed2 * speed2)
-            else:
-                w_r = dv_r = dw_r = 0.0
-            norm = math.sqrt(dot11)  # formation.unit_tangent
-            safe = norm if norm > 0.0 else 1.0
-            rc = x1 / safe if norm > 0.0 else 1.0
-            rs = y1 / safe
+                speed, w_r, dv_r, dw_r, rc, rs = _unicycle(x1, y1, x2, y2, x3, y3, True)
             pose_x[i], pose_y[i] = x0 + d * rc, y0 + d * rs
             # Simulation.snapshot: heading and the reference point's world velocity (eq 7)
             th, v, om = state[b, i, 2], state[b, i, 3], state[b, i, 4]
-            ci, si = math.cos(th), math.sin(th)
+            ci, si = _cos_sin(memo, b * N + i, th)
             c[i], s[i] = ci, si
+            px[i], py[i] = state[b, i, 0], state[b, i, 1]
+            body_x[i], body_y[i] = px[i] - ci * d, py[i] - si * d
             dw = d * om
             vx[i], vy[i] = v * ci - dw * si, v * si + dw * ci
             # Simulation.observe, own columns; control.tracking_error and heading_error (eq 22)
-            dx, dy = pose_x[i] - state[b, i, 0], pose_y[i] - state[b, i, 1]
+            dx, dy = pose_x[i] - px[i], pose_y[i] - py[i]
             own_values = (v, om, ci * dx + si * dy, -si * dx + ci * dy, rs * ci - rc * si,
                           rc * ci + rs * si, speed, w_r, dv_r, dw_r, 1.0 if i == lead else 0.0)
             for k in range(11):
                 obs_b[i, k] = own_values[k]
             for k in range(n_flags):
                 obs_b[i, 11 + k] = zone_flags[zone, i, k]
-            err_x[i], err_y[i] = state[b, i, 0] - pose_x[i], state[b, i, 1] - pose_y[i]
+            err_x[i], err_y[i] = px[i] - pose_x[i], py[i] - pose_y[i]
         # Simulation._neighbours: R_i^T (P_j - P_i) and its rate, j != i in order
         for i in range(N):
-            col = own
+            ci, si, xi, yi, vxi, vyi = c[i], s[i], px[i], py[i], vx[i], vy[i]
             for j in range(N):
                 if j == i:
                     continue
-                rx, ry = state[b, j, 0] - state[b, i, 0], state[b, j, 1] - state[b, i, 1]
-                rvx, rvy = vx[j] - vx[i], vy[j] - vy[i]
-                obs_b[i, col] = c[i] * rx + s[i] * ry
-                obs_b[i, col + 1] = c[i] * ry - s[i] * rx
-                obs_b[i, col + 2] = c[i] * rvx + s[i] * rvy
-                obs_b[i, col + 3] = c[i] * rvy - s[i] * rvx
-                col += 4
-            for k in range(obs_size):  # Simulation.observations: clip into the bounds
+                col = own + 4 * (j if j < i else j - 1)
+                rx, ry, rvx, rvy = px[j] - xi, py[j] - yi, vx[j] - vxi, vy[j] - vyi
+                obs_b[i, col] = ci * rx + si * ry
+                obs_b[i, col + 1] = ci * ry - si * rx
+                obs_b[i, col + 2] = ci * rvx + si * rvy
+                obs_b[i, col + 3] = ci * rvy - si * rvx
+            # Simulation.observations: clip into the bounds (np.minimum, np.maximum: NaN stays)
+            for k in range(obs_size):
                 value = obs_b[i, k]
-                if value > observation_high[k]:
-                    obs_b[i, k] = observation_high[k]
-                elif value < low[k]:
-                    obs_b[i, k] = low[k]
-        # Simulation.measurements: pairs (i < j) in np.triu_indices order
+                value = observation_high[k] if value > observation_high[k] else value
+                obs_b[i, k] = low[k] if value < low[k] else value
+        # Simulation.measurements: pairs (i < j) in np.triu_indices order, reference points
+        # and body centres (axle midpoints)
         nearest, nan = np.inf, False
         p = 0
         for i in range(N):
             for j in range(i + 1, N):
-                ddx, ddy = state[b, i, 0] - state[b, j, 0], state[b, i, 1] - state[b, j, 1]
+                ddx, ddy = px[i] - px[j], py[i] - py[j]
                 sep = math.sqrt(ddx * ddx + ddy * ddy)
-                bx = (state[b, i, 0] - c[i] * d) - (state[b, j, 0] - c[j] * d)
-                by = (state[b, i, 1] - s[i] * d) - (state[b, j, 1] - s[j] * d)
+                bx, by = body_x[i] - body_x[j], body_y[i] - body_y[j]
                 gap = math.sqrt(bx * bx + by * by) - body_gap
                 separations[b, p], gaps[b, p] = sep, gap
                 if gap < 0.0:
@@ -284,17 +318,22 @@ def evaluate(state, frame, curved, offsets, rate1, rate2, rate3, has_rates, d, l
                     robot_collision[b, i] = robot_collision[b, j] = True
                 nan = nan or sep != sep
                 nearest = min(nearest, sep)
+                depth = max(reach - sep, 0.0)
+                depth2[p] = depth * depth
                 p += 1
         min_separation[b] = np.nan if nan else nearest
         # Simulation._per_robot (np.bincount order): first as robot i of a pair, then as j
         intr[:] = 0.0
-        for role in range(2):
-            p = 0
-            for i in range(N):
-                for j in range(i + 1, N):
-                    depth = max(reach - separations[b, p], 0.0)
-                    intr[i if role == 0 else j] += depth * depth
-                    p += 1
+        p = 0
+        for i in range(N):
+            for _ in range(i + 1, N):
+                intr[i] += depth2[p]
+                p += 1
+        p = 0
+        for i in range(N):
+            for j in range(i + 1, N):
+                intr[j] += depth2[p]
+                p += 1
         for i in range(N):
             sx, sy = err_x[i] - err_x[lead], err_y[i] - err_y[lead]
             shape_sq[i] = sx * sx + sy * sy

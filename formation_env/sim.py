@@ -178,20 +178,26 @@ class Simulation:
         self._zone_flags = flags
         self._frames = None  # formation.PathFrame at steps 0, 1, ..., filled on demand
         self._start = None  # (first zone, leader, slots) at the start of every episode
-        self._start_pose = None  # the reference poses at t = 0, when the scenario has no starts
+        self._start_pose = None  # (start poses, their zone) of every episode without poses
         self._disturbed = s.disturbance.active
         self._zone_bounds = zones.zone_bounds(self.rects)
         self._switch_bounds = zones.zone_bounds(self.rects, s.control.switch_margin)
         self._env_index = np.arange(B)
         self._task_led = np.concatenate([self.capable, np.zeros((1, N), bool)])  # [zone, leader]
         self._path_end = self.episode_time - 1e-9
-        # the kernels' constants (kernels.py), as the numpy code computes them
-        self._kernel_zones = tuple(np.concatenate(b, -1).T.copy()  # (4, Z) each
-                                   for b in (self._zone_bounds, self._switch_bounds))
-        w = s.reward
-        self._reward_weights = np.array([w.tracking, w.formation, w.separation, w.collision,
-                                         w.effort, w.task], dtype=float)
+        # the kernels' constant arguments (kernels.py), as the numpy code computes them
+        zone_bounds = tuple(np.concatenate(b, -1).T.copy()  # (4, Z) each
+                            for b in (self._zone_bounds, self._switch_bounds))
+        p, w = self.nominal, s.reward
+        self._advance_constants = (
+            self._disturbed, self.torque_limit, float(p.wheel_radius), float(p.half_axle),
+            float(p.d), self.dt, self.substeps, *zone_bounds, bool(s.control.switch_margin))
+        self._evaluate_constants = (
+            self.d, self._zone_flags, self._task_led, self.observation_high, self.obs_size,
+            2 * s.model.body_radius, self.gains.repulsion_range, self._path_end,
+            np.array([w.tracking, w.formation, w.separation, w.collision, w.effort, w.task]))
         self._no_rates = np.zeros((1, 1, 2))
+        self._heading = np.full((3, B, N), np.nan)  # kernels._cos_sin's memo
 
         self.state = np.zeros((B, N, robot.STATE_DIM))
         self.time = np.zeros(B)
@@ -236,18 +242,26 @@ class Simulation:
         self.steps[ids] = 0
         self.switch_time[ids] = 0.0
         self._start_formation(ids)
-        if poses is None:
-            start = [r.start for r in self.scenario.robots]
-            if start[0] is None:  # on the references at t = 0: the same every episode
-                if self._start_pose is None:
-                    self._start_pose = self.references(ids[:1])[0][0]
-                start = self._start_pose
-            self.state[ids, :, :3] = start
+        if poses is None:  # the scenario's start, the same every episode
+            if self._start_pose is None:
+                self._start_pose = self._scenario_start(ids[0])
+            self.state[ids, :, :3], self.current_zone[ids] = self._start_pose
         else:
             self.state[ids, :, :3] = poses
-        self.state[ids, :, 2] = robot.wrap_angle(self.state[ids, :, 2])
+            self.state[ids, :, 2] = robot.wrap_angle(self.state[ids, :, 2])
+            self.current_zone[ids] = zones.zone_index(
+                zones.formation_centre(self.state[ids, :, :2]), *self._zone_bounds)
         self.state[ids, :, 3:] = 0.0
         self._enter_start_zone(ids)
+
+    def _scenario_start(self, b):
+        """The scenario's start poses ``(N, 3)`` (its ``start`` entries, else on the references
+        at t = 0 of env ``b``, just given the start formation) and the zone of their centre."""
+        start = [r.start for r in self.scenario.robots]
+        pose = np.array(self.references([b])[0][0] if start[0] is None else start, dtype=float)
+        pose[:, 2] = robot.wrap_angle(pose[:, 2])
+        centre = zones.formation_centre(pose[None, :, :2])
+        return pose, zones.zone_index(centre, *self._zone_bounds)[0]
 
     def _start_formation(self, ids):
         """The formation before the start poses exist: the zone at the leader path's start, its
@@ -269,9 +283,7 @@ class Simulation:
 
     def _enter_start_zone(self, ids):
         """The zone holding the actual start centre is the active one, without a switch event:
-        its specialist leads from the start."""
-        centre = zones.formation_centre(self.state[ids, :, :2])
-        self.current_zone[ids] = zones.zone_of(centre, self.rects)
+        its specialist leads from the start (``current_zone`` is set)."""
         for b, z in zip(ids, self.current_zone[ids]):
             if z != zones.NO_ZONE and z != self.active_zone[b]:
                 self._switch(b, int(z))
@@ -282,6 +294,10 @@ class Simulation:
         """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``,
         whatever is enabled, so streams never shift."""
         dist, n = self.scenario.disturbance, self.num_robots
+        if not self._disturbed:  # nothing to draw: the plant stays nominal, the streams move on
+            for rng in rngs:
+                rng.random((n, 12))
+            return
         u = np.stack([rng.random((n, 12)) for rng in rngs])  # (envs, N, 12)
 
         def lerp(bounds, x):
@@ -417,13 +433,11 @@ class Simulation:
         The plant saturates them at ``torque_limit``, then adds the disturbance torque.
         """
         if self.backend == "numba" and not self._plant_terms["friction_on"]:  # tanh: numpy's
-            p, (bounds, switch_bounds) = self.plant, self._kernel_zones
+            p = self.plant
             self.state, self.time, self.current_zone, now, entered = kernels.advance(
-                self.state, self._kernel_array(torque, 2), self.torque_limit, self.disturbance,
-                self.time, self._disturbed, p.mbar_v, p.mbar_w, p.coriolis,
-                self._plant_terms["coriolis_on"], float(p.wheel_radius), float(p.half_axle),
-                float(p.d), self.dt, self.substeps, self.steps, bounds, switch_bounds,
-                bool(self.scenario.control.switch_margin), self.active_zone)
+                self.state, self._heading, self._kernel_array(torque, 2), self.time, self.steps,
+                self.active_zone, p.mbar_v, p.mbar_w, p.coriolis, self._plant_terms["coriolis_on"],
+                self.disturbance, *self._advance_constants)
         else:
             applied = np.minimum(np.maximum(torque, -self.torque_limit), self.torque_limit)
             if self._disturbed:
@@ -570,11 +584,8 @@ class Simulation:
         rates = rates if has_rates else [self._no_rates] * 3
         rows = self._frame_rows()
         obs, rewards, *values = kernels.evaluate(
-            self.state, rows, rows.shape[-1] > 10, offsets, *rates, has_rates, self.d,
-            self.leader, self.active_zone, self._zone_flags, self._task_led,
-            self.observation_high, self.obs_size, 2 * self.scenario.model.body_radius,
-            self.gains.repulsion_range, self.time, self._path_end,
-            self._kernel_array(action, 2), self._reward_weights)
+            self.state, self._heading, rows, offsets, *rates, has_rates, self.leader,
+            self.active_zone, self.time, self._kernel_array(action, 2), *self._evaluate_constants)
         return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
 
     def rewards(self, m, action):

@@ -137,7 +137,7 @@ class BatchedFormationEnv:
                                             dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (B, N, 2), dtype=np.float32)
         self._obs = None  # the observations the next actions are chosen from
-        self._start = None  # (reset state, its first observation), see _first_observations
+        self._start = None  # the first observation after an autoreset, see _first_observations
 
     # --- reset and step --------------------------------------------------------------------------
 
@@ -179,23 +179,13 @@ class BatchedFormationEnv:
         return obs, rewards, terminated, truncated, infos
 
     def _first_observations(self, ids):
-        """Observations of the environments ``ids`` just reset.  An episode that starts from the
-        scenario's start state always has the same first observation, so that one is computed
-        once and reused for every environment whose reset state matches it exactly (the match is
-        checked, so a reset that starts elsewhere is computed)."""
-        sim = self.sim
-        fields = ("state", "leader", "active_zone", "slots", "offset_start", "offset_target")
-        if self._start is not None:
-            same = np.ones(len(ids), dtype=bool)
-            for name, value in zip(fields, self._start[0], strict=True):
-                rows = getattr(sim, name)[ids]
-                same &= (rows == value).reshape(len(ids), -1).all(-1)
-            if same.all():
-                return self._start[1]
-        obs = sim.observations(sim.snapshot(ids))
-        b = ids[0]
-        self._start = (tuple(getattr(sim, name)[b].copy() for name in fields), obs[0])
-        return obs
+        """Observations of the environments ``ids`` just autoreset.  An autoreset starts from
+        the scenario's start (``Simulation.reset`` without poses): the same state, formation and
+        zone every time, and the observation depends on nothing else (not on the disturbances
+        drawn), so it is computed once and reused."""
+        if self._start is None:
+            self._start = self.sim.observations(self.sim.snapshot(ids[:1]))[0]
+        return self._start
 
     def close(self):
         pass
