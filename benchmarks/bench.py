@@ -45,6 +45,7 @@ import numpy as np  # noqa: E402
 
 import formation_env  # noqa: E402
 from formation_env import formation  # noqa: E402
+from formation_env import sim as simulation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "performance.md"
@@ -53,6 +54,7 @@ BATCH_SIZES = (1, 64, 1024, 8192)
 ROBOT_COUNTS = (3, 10, 30, 100)
 SCALING_ENVS = 64
 ACTION_BLOCK = 256  # steps of actions pre-sampled per numpy call (fewer for big batches)
+NUMPY_COMPARED = ("parallel_env", "batched/1024", "scaling/100")  # also run with numpy
 TARGETS = {"parallel_env": 10_000, "batched_B1024_N3": 5_000_000, "scaling_N100_B64": 1_000_000}
 
 
@@ -117,9 +119,9 @@ def _runner(step, per_call, warmup):
     return runner
 
 
-def parallel_env_runner(warmup, seed=0, stats=None):
+def parallel_env_runner(warmup, seed=0, stats=None, backend=None):
     """Env-steps/s of ``formation_env.parallel_env("paper")`` with random actions."""
-    env = formation_env.parallel_env("paper")
+    env = formation_env.parallel_env("paper", backend=backend)
     agents = env.possible_agents
     n = len(agents)
     rng = np.random.default_rng(seed)
@@ -144,9 +146,9 @@ def parallel_env_runner(warmup, seed=0, stats=None):
     return _runner(step, 1, warmup)
 
 
-def batched_runner(scenario, num_envs, warmup, seed=0, stats=None):
+def batched_runner(scenario, num_envs, warmup, seed=0, stats=None, backend=None):
     """Agent-steps/s of ``BatchedFormationEnv`` with random actions, autoreset included."""
-    venv = formation_env.BatchedFormationEnv(scenario, num_envs)
+    venv = formation_env.BatchedFormationEnv(scenario, num_envs, backend=backend)
     B, N = venv.num_envs, venv.num_robots
     rng = np.random.default_rng(seed)
     block_len = max(1, min(ACTION_BLOCK, (1 << 21) // (B * N * 2)))
@@ -228,6 +230,17 @@ def run(quick=False, seconds=None, repeats=None, peers=None, batch_sizes=BATCH_S
         stats[key] = {}
         runners[key] = batched_runner(scenario, SCALING_ENVS, warmup, stats=stats[key])
         memory[key] = (scenario, SCALING_ENVS, 3 if quick else 10)
+    # the headline figures again with the numpy backend, when the default is numba's kernels
+    compared = [k for k in (("parallel_env", "batched/64") if quick else NUMPY_COMPARED)
+                if k in runners and simulation.choose_backend() == "numba"]
+    for key in compared:
+        if key == "parallel_env":
+            runners["numpy/" + key] = parallel_env_runner(warmup, backend="numpy")
+        else:
+            group, size = key.split("/")
+            scenario = "paper" if group == "batched" or size == "3" else scaled_scenario(int(size))
+            envs = int(size) if group == "batched" else SCALING_ENVS
+            runners["numpy/" + key] = batched_runner(scenario, envs, warmup, backend="numpy")
     available = {}
     if peers:
         available, extra = peer_runners()
@@ -254,6 +267,7 @@ def run(quick=False, seconds=None, repeats=None, peers=None, batch_sizes=BATCH_S
     res["parallel_env"] = figure("parallel_env")
     res["batched"] = {k.split("/")[1]: figure(k) for k in runs if k.startswith("batched/")}
     res["scaling"] = {k.split("/")[1]: figure(k) for k in runs if k.startswith("scaling/")}
+    res["numpy_backend"] = {k[len("numpy/"):]: figure(k) for k in runs if k.startswith("numpy/")}
     res["peers"] = {"available": available}
     res["peers"].update({k: figure(k) for k in runs if k.startswith(("mpe2", "vmas"))})
     res["ratios"] = ratios(res)
@@ -286,8 +300,11 @@ def machine():
                 break
     except OSError:
         cpu = platform.processor() or "unknown"
+    kernels = simulation.kernels
     return dict(cpu=cpu, cores=os.cpu_count(), python=platform.python_version(),
                 numpy=np.__version__, platform=platform.platform(),
+                backend=simulation.choose_backend(),
+                numba=None if kernels is None else kernels.numba.__version__,
                 formation_env=formation_env.__version__, load_average=_load(),
                 numpy_call_ns=numpy_call_ns())
 
@@ -338,7 +355,8 @@ def report(res) -> str:
              "for the peers); this page was written by that command.", "",
              "## Machine", "",
              f"- CPU: {m['cpu']} ({m['cores']} logical cores; BLAS and torch pinned to 1 thread)",
-             f"- Python {m['python']}, numpy {m['numpy']}, formation-env {m['formation_env']}",
+             f"- Python {m['python']}, numpy {m['numpy']}, numba {m['numba'] or 'not installed'},"
+             f" formation-env {m['formation_env']}; backend `{m['backend']}`",
              f"- {m['platform']}",
              f"- medians of {res['repeats']} runs of {res['seconds']:g} s each, timed round-robin"
              + (" (--quick)" if res["quick"] else ""),
@@ -375,6 +393,15 @@ def report(res) -> str:
     for n, fig in res["scaling"].items():
         lines.append(f"| {n} | {fig['obs_dim']} | {_fmt(fig['rate'])} | "
                      f"{_fmt(fig['rate'] / int(n))} | {_mib(fig['peak_memory_bytes'])} |")
+    if res["numpy_backend"]:
+        lines += ["", "### The numba backend against the numpy one, same run", "",
+                  "The same envs with `backend=\"numpy\"` (the definition the kernels are "
+                  "tested against bit for bit, `tests/test_kernels.py`).", "",
+                  "| what | numba | numpy | ratio |", "|---|---|---|---|"]
+        for key, fig in res["numpy_backend"].items():
+            ours = _lookup(res, key)["rate"]
+            lines.append(f"| {key} | {_fmt(ours)} | {_fmt(fig['rate'])} | "
+                         f"{ours / fig['rate']:.1f} |")
     p = res["peers"]
     lines += ["", "## Peers, same run", ""]
     if len(p) <= 1:
@@ -399,46 +426,40 @@ def report(res) -> str:
 
 NOTES = """## Where the time goes, and what was done
 
-Profiled with cProfile and line_profiler.  A step is RK4 (four derivative evaluations), the
-references, the observations, the measurements (pairwise distances, collisions, formation
-error), the rewards and the autoresets, all numpy over `(B, N, ...)` arrays.  Before this work,
-measured on this machine the same way (and also under load), the ParallelEnv ran ~360
-env-steps/s, the simulation at B = 1024 ~0.33 M agent-steps/s and at N = 100, B = 64 ~0.05 M.
+A step is RK4 (four derivative evaluations), the zone tests, the references, the observations,
+the measurements (pairwise distances, collisions, formation error), the rewards and the
+autoresets.  The numpy code (`robot.py`, `formation.py`, `sim.py`) defines every number; in
+numpy a step of a few robots is ~200 calls of ~0.5 us each, and a large batch is many passes
+over `(B, N, ...)` arrays (the numpy figures above).
 
-- **Small batches (the ParallelEnv, B = 1)** are bound by numpy's per-call overhead (~0.3 us per
-  ufunc on 3-element arrays), not by arithmetic: a step is still ~200 numpy calls, plus the
-  dicts of the PettingZoo API.  The work was to cut calls: one `Simulation.snapshot()` per step
-  shared by the observations and the measurements (the references were computed twice and the
-  robots' cos/sin four times per step); the leader path's frame tabulated over step indices
-  (time is `steps * dt`), one indexing per step; structural zeros skipped (`LinePath.straight`,
-  and fixed slots when `reform_time = 0`: no slot-curve rates); RK4 in component-major rows that
-  re-evaluates only `(theta, v, omega)` at the stages, with `Bbar tau` and a state-independent
-  acceleration computed once per step; sin/cos of the heading error from the angle-difference
-  identities and the reference heading as `c1 / |c1|` instead of `cos(arctan2(...))`; ufunc
-  clipping; zone bounds, the start formation and pose, the per-zone observation flags and the
-  plant's friction/Coriolis flags computed once; the reset draws vectorised.
-- **Large batches (B >= 1024)**: numpy is slow on arrays whose innermost axis is tiny (an
-  `(B, N, 2)` operation runs ~8x slower than two `(B, N)` ones here), so the measurements, the
-  observation columns, the zone tests (zones leading) and the formation centre work per
-  coordinate; per-robot sums of pair terms use `np.bincount` in `np.add.at`'s order (so an
-  environment's numbers never depend on the rest of the batch).  What remains is float64
-  `sin`/`cos` (libm, ~9 ns per element, ten per robot and step), the neighbour block of the
-  observation, and the autoresets (an episode's first observation is reused when the reset state
-  is the scenario's, checked exactly).
-- **Many robots (N = 100)**: the observation holds 4 (N - 1) neighbour values per robot (411
-  floats), so a step of B = 64 writes ~2.6 M float64 values through small-inner-axis gathers and
-  rotations, and the measurements handle 4950 pairs per environment: memory-bound, and far from
-  the 1 M agent-steps/s target.
+The default backend is `formation_env/kernels.py` (numba, the `fast` extra): `advance` is
+`Simulation.step` (clip, disturbance, RK4, angle wrap, formation centres and zone tests) and
+`evaluate` is `snapshot` + `observations` + `measurements` + `rewards`, each one compiled loop
+over environments and robots.  Every line mirrors a numpy expression in the same order of
+operations, compiled without fastmath (IEEE arithmetic, no reassociation, no fused
+multiply-add), and uses only functions whose numpy and libm results agree bit for bit here
+(`sqrt`, `sin`, `cos`, `mod`; numpy's vectorised `tanh`, `exp`, `arctan2` and `power` differ
+from libm in the last bit, so friction, which uses `tanh`, is stepped by numpy, and
+`formation.slot_curve` writes `w**3` as `w * w * w`); sums over robots replay numpy's pairwise
+summation.  `tests/test_kernels.py` runs both backends side by side on every scenario feature
+(straight and curved paths, blended slots, the `paper` variant, substeps, disturbances,
+friction, margins, leader and slot rules, formations outside every zone, 3 to 100 robots,
+B = 1024) and requires every state, observation, reward and measurement to be equal, bit for
+bit, at every step; the package imports and runs without numba (tested in a subprocess).
 
-Results are unchanged to round-off: over 700-step runs (reference controller plus noise, and
-random torques) of every built-in scenario, of every path type, of blended re-formations and of
-the nearest-capable / min-travel rules, the largest differences are 4e-12 N m in torques, 3e-13
-m in states and 2e-14 relative everywhere; the states of random-torque runs of the paper scenario
-are bit for bit what they were.  A batch equals separate runs bit for bit, and the batched env
-equals B ParallelEnvs bit for bit (`tests/test_vector.py`).
-
-A compiled kernel (numba) would remove the per-call overhead and fuse the passes, but it would
-be a second implementation of every equation, so it is not used: the numpy code is the only one.
+- **Small batches (the ParallelEnv)**: the step is two compiled calls (~10 us) plus the
+  PettingZoo API (dicts of actions, observations, rewards and infos, the action checks).
+- **Large batches (B >= 1024)**: the floor is libm's `sincos`: four per robot and step (RK4
+  stages 2-4 and the new heading; the first stage and the evaluation reuse the last one, kept in
+  a memo keyed by the exact angle), ~45 % of a step.  The rest is RK4 arithmetic, the
+  observation writes, Python for the rare events (leader switches, autoresets) and the infos'
+  copies.  Autoresets reuse the scenario start (its poses and zone, computed once) and its first
+  observation; undisturbed scenarios only advance the generators at reset.
+- **Many robots (N = 100)**: each robot observes its 99 neighbours (411 floats) and each
+  environment has 4950 pairs: about 2.6 M float32 writes and 0.6 M square roots per step of
+  B = 64.
+- The kernels take at most 128 robots (numpy sums more in several blocks); larger formations
+  use numpy (`backend="auto"`).
 """
 
 
@@ -469,12 +490,22 @@ def main(argv=None):
     return res
 
 
+def _lookup(res, key):
+    """The figure of ``key`` (``parallel_env``, ``batched/B``, ``scaling/N``) in ``res``."""
+    if key == "parallel_env":
+        return res[key]
+    group, size = key.split("/")
+    return res[group][size]
+
+
 def _figures(res):
     yield "parallel_env", res["parallel_env"]["rate"]
     for group in ("batched", "scaling"):
         for k, fig in res[group].items():
             yield f"{group}[{k}]", fig["rate"]
             yield f"{group}[{k}].memory", fig["peak_memory_bytes"]
+    for k, fig in res.get("numpy_backend", {}).items():
+        yield f"numpy_backend[{k}]", fig["rate"]
 
 
 if __name__ == "__main__":

@@ -196,16 +196,17 @@ def _cos_sin(memo, r, th):
 
 
 @_jit
-def evaluate(state, heading, frame, offsets, rate1, rate2, rate3, has_rates, leader,
-             active_zone, time, action, d, zone_flags, task_led_table, observation_high, obs_size,
-             body_gap, reach, path_end, weights):
+def evaluate(state, heading, frame_table, frame_rows, offsets, rate1, rate2, rate3, has_rates,
+             leader, active_zone, time, action, d, zone_flags, task_led_table, observation_high,
+             obs_size, body_gap, reach, path_end, weights):
     """:meth:`Simulation.snapshot`, ``observations``, ``measurements`` and ``rewards`` at once.
 
-    ``frame (B, 10 | 13)``: the packed :class:`formation.PathFrame` rows (13 on a curved path:
-    with the turn rates); ``offsets (B, N, 2)`` and, if ``has_rates``, their rates ``rate1``,
-    ``rate2``, ``rate3 (B, N, 2)``; ``weights``: the reward weights ``(tracking, formation,
-    separation, collision, effort, task)``.  Returns the observations ``(B, N, obs_size)``
-    float32 (clipped), the rewards and the arrays of ``measurements`` (``sim.MEASUREMENTS``).
+    ``frame_table[frame_rows]``: the packed :class:`formation.PathFrame` rows ``(B, 10 | 13)``
+    (13 on a curved path: with the turn rates); ``offsets (B, N, 2)`` and, if ``has_rates``,
+    their rates ``rate1``, ``rate2``, ``rate3 (B, N, 2)``; ``weights``: the reward weights
+    ``(tracking, formation, separation, collision, effort, task)``.  Returns the observations
+    ``(B, N, obs_size)`` float32 (clipped), the rewards and the arrays of ``measurements``
+    (``sim.MEASUREMENTS``).
     """
     B, N = state.shape[0], state.shape[1]
     P = N * (N - 1) // 2
@@ -229,12 +230,12 @@ def evaluate(state, heading, frame, offsets, rate1, rate2, rate3, has_rates, lea
     zone_rows = zone_flags.shape[0]
     n_flags = zone_flags.shape[2]
     own = 11 + n_flags
-    curved = frame.shape[1] > 10
+    curved = frame_table.shape[1] > 10
     general = curved or has_rates
     w_track, w_form, w_sep, w_coll, w_eff, w_task = (weights[0], weights[1], weights[2],
                                                      weights[3], weights[4], weights[5])
     for b in range(B):
-        row = frame[b]
+        row = frame_table[frame_rows[b]]
         fc, fs = row[8], row[9]
         w, w1, w2 = (row[10], row[11], row[12]) if curved else (0.0, 0.0, 0.0)
         lead = leader[b]
@@ -278,10 +279,11 @@ def evaluate(state, heading, frame, offsets, rate1, rate2, rate3, has_rates, lea
             vx[i], vy[i] = v * ci - dw * si, v * si + dw * ci
             # Simulation.observe, own columns; control.tracking_error and heading_error (eq 22)
             dx, dy = pose_x[i] - px[i], pose_y[i] - py[i]
-            own_values = (v, om, ci * dx + si * dy, -si * dx + ci * dy, rs * ci - rc * si,
-                          rc * ci + rs * si, speed, w_r, dv_r, dw_r, 1.0 if i == lead else 0.0)
-            for k in range(11):
-                obs_b[i, k] = own_values[k]
+            obs_b[i, 0], obs_b[i, 1] = v, om
+            obs_b[i, 2], obs_b[i, 3] = ci * dx + si * dy, -si * dx + ci * dy
+            obs_b[i, 4], obs_b[i, 5] = rs * ci - rc * si, rc * ci + rs * si
+            obs_b[i, 6], obs_b[i, 7], obs_b[i, 8], obs_b[i, 9] = speed, w_r, dv_r, dw_r
+            obs_b[i, 10] = 1.0 if i == lead else 0.0
             for k in range(n_flags):
                 obs_b[i, 11 + k] = zone_flags[zone, i, k]
             err_x[i], err_y[i] = px[i] - pose_x[i], py[i] - pose_y[i]

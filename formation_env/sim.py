@@ -329,20 +329,22 @@ class Simulation:
 
     def path_frame(self, ids=slice(None)) -> formation.PathFrame:
         """The leader path's frame at the envs' current times."""
-        return formation.PathFrame.unpacked(self._frame_rows(ids))
+        table, rows = self._frame_table(ids)
+        return formation.PathFrame.unpacked(table[rows])
 
-    def _frame_rows(self, ids=slice(None)):
-        """:meth:`path_frame` packed.  Time is ``steps * dt``, so the frame comes from a table
-        over step indices, filled on demand with the very numbers :func:`formation.path_frame`
-        gives at those times."""
+    def _frame_table(self, ids=slice(None)):
+        """The packed :meth:`path_frame` as ``(table, rows)``: the frames are ``table[rows]``.
+        Time is ``steps * dt``, so the table is over step indices, filled on demand with the
+        very numbers :func:`formation.path_frame` gives at those times (beyond
+        ``FRAME_TABLE_LIMIT`` steps the frames are evaluated directly)."""
         steps = self.steps[ids]
         last = int(steps.max()) if steps.size else 0
         if last >= FRAME_TABLE_LIMIT:
-            return formation.path_frame(self.path, self.time[ids]).packed()
+            return formation.path_frame(self.path, self.time[ids]).packed(), np.arange(len(steps))
         if self._frames is None or last >= len(self._frames):
             count = min(max(2 * last + 2, self.scenario.max_steps + 2), FRAME_TABLE_LIMIT)
             self._frames = formation.path_frame(self.path, np.arange(count) * self.dt).packed()
-        return self._frames[steps]
+        return self._frames, steps
 
     def reference_state(self, ids=slice(None)) -> formation.References:
         """Every robot's reference now (pose, rates, heading's cos and sin), eqs (23-26)."""
@@ -472,8 +474,10 @@ class Simulation:
         ctl = self.scenario.control
         old_zone, old_leader = int(self.active_zone[b]), int(self.leader[b])
         self._before_switch[b] = (old_leader, self.slots[b].copy())
-        offsets_now = self.slot_offsets(slice(b, b + 1))[0][0]
-        self.offset_start[b] = offsets_now
+        if ctl.reform_time > 0.0:  # the blend starts from where the slots are now
+            self.offset_start[b] = self.slot_offsets(slice(b, b + 1))[0][0]
+        else:  # the slots jumped at the last switch: they are at their targets
+            self.offset_start[b] = self.offset_target[b]
         self.switch_time[b] = self.time[b]
         self.active_zone[b] = zone
         if ctl.leader_rule == "specialist":
@@ -579,13 +583,16 @@ class Simulation:
             snap = self.snapshot()
             m = self.measurements(snap)
             return self.observations(snap), m, self.rewards(m, action)
-        offsets, *rates = self.slot_offsets()
+        if self.scenario.control.reform_time > 0.0:
+            offsets, *rates = self.slot_offsets()
+        else:  # the slots jump: the targets, no rates (blended_offsets without its copy)
+            offsets, rates = self.offset_target, [None]
         has_rates = rates[0] is not None
         rates = rates if has_rates else [self._no_rates] * 3
-        rows = self._frame_rows()
         obs, rewards, *values = kernels.evaluate(
-            self.state, self._heading, rows, offsets, *rates, has_rates, self.leader,
-            self.active_zone, self.time, self._kernel_array(action, 2), *self._evaluate_constants)
+            self.state, self._heading, *self._frame_table(), offsets, *rates, has_rates,
+            self.leader, self.active_zone, self.time, self._kernel_array(action, 2),
+            *self._evaluate_constants)
         return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
 
     def rewards(self, m, action):
