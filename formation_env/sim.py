@@ -177,8 +177,8 @@ class Simulation:
         flags[np.arange(len(s.zones)), :, 1 + self.zone_task] = 1.0
         self._zone_flags = flags
         self._frames = None  # formation.PathFrame at steps 0, 1, ..., filled on demand
-        self._start = None  # (first zone, leader, slots) at the start of every episode
-        self._start_pose = None  # (start poses, their zone) of every episode without poses
+        self._start = None  # (first zone, leader, slots, their offsets) of every episode
+        self._start_pose = None  # (start state, its zone) of every episode without poses
         self._disturbed = s.disturbance.active
         self._zone_bounds = zones.zone_bounds(self.rects)
         self._switch_bounds = zones.zone_bounds(self.rects, s.control.switch_margin)
@@ -209,7 +209,10 @@ class Simulation:
         self.offset_start = np.zeros((B, N, 2))
         self.offset_target = np.zeros((B, N, 2))
         self.switch_time = np.zeros(B)
-        self._before_switch = [None] * B  # (leader, slots) before the last switch, per env
+        # leader and slots before each env's last switch (for assign_leader); -1: no switch
+        self._prior_leader = np.full(B, -1, dtype=np.int64)
+        self._prior_slots = np.zeros((B, N), dtype=np.int64)
+        self._zone_names = [z.name for z in s.zones] + [None]  # index NO_ZONE -> None
         ones = np.ones((B, N))
         self.plant = Plant(self.nominal.mbar_v * ones, self.nominal.mbar_w * ones,
                            self.nominal.coriolis * ones, self.nominal.wheel_radius,
@@ -233,11 +236,12 @@ class Simulation:
         None for the scenario's.
         """
         ids = np.arange(self.num_envs) if env_ids is None else np.atleast_1d(env_ids)
-        seeds = [None] * len(ids) if seeds is None else list(seeds)
+        rngs = [self.np_random[b] for b in ids]
         for k, b in enumerate(ids):
-            if seeds[k] is not None or self.np_random[b] is None:
-                self.np_random[b], _ = seeding.np_random(seeds[k])
-        self._draw_disturbance(ids, [self.np_random[b] for b in ids])
+            seed = None if seeds is None else seeds[k]
+            if seed is not None or rngs[k] is None:
+                self.np_random[b] = rngs[k] = seeding.np_random(seed)[0]
+        self._draw_disturbance(ids, rngs)
         self.time[ids] = 0.0
         self.steps[ids] = 0
         self.switch_time[ids] = 0.0
@@ -245,23 +249,25 @@ class Simulation:
         if poses is None:  # the scenario's start, the same every episode
             if self._start_pose is None:
                 self._start_pose = self._scenario_start(ids[0])
-            self.state[ids, :, :3], self.current_zone[ids] = self._start_pose
+            self.state[ids], self.current_zone[ids] = self._start_pose
         else:
             self.state[ids, :, :3] = poses
             self.state[ids, :, 2] = robot.wrap_angle(self.state[ids, :, 2])
+            self.state[ids, :, 3:] = 0.0
             self.current_zone[ids] = zones.zone_index(
                 zones.formation_centre(self.state[ids, :, :2]), *self._zone_bounds)
-        self.state[ids, :, 3:] = 0.0
         self._enter_start_zone(ids)
 
     def _scenario_start(self, b):
-        """The scenario's start poses ``(N, 3)`` (its ``start`` entries, else on the references
-        at t = 0 of env ``b``, just given the start formation) and the zone of their centre."""
+        """The scenario's start state ``(N, 5)``, at rest on its ``start`` poses (else on the
+        references at t = 0 of env ``b``, just given the start formation), and the zone of its
+        centre."""
         start = [r.start for r in self.scenario.robots]
-        pose = np.array(self.references([b])[0][0] if start[0] is None else start, dtype=float)
-        pose[:, 2] = robot.wrap_angle(pose[:, 2])
-        centre = zones.formation_centre(pose[None, :, :2])
-        return pose, zones.zone_index(centre, *self._zone_bounds)[0]
+        state = np.zeros((self.num_robots, robot.STATE_DIM))
+        state[:, :3] = self.references([b])[0][0] if start[0] is None else start
+        state[:, 2] = robot.wrap_angle(state[:, 2])
+        centre = zones.formation_centre(state[None, :, :2])
+        return state, zones.zone_index(centre, *self._zone_bounds)[0]
 
     def _start_formation(self, ids):
         """The formation before the start poses exist: the zone at the leader path's start, its
@@ -271,24 +277,25 @@ class Simulation:
             first = zones.zone_of(self.path(0.0)[0], self.rects)
             leader = (self.specialist[first] if first != zones.NO_ZONE
                       else self.scenario.initial_leader)
-            self._start = first, leader, zones.exchange_slots(np.arange(self.num_robots), 0,
-                                                              leader)
-        first, leader, slots = self._start
+            slots = zones.exchange_slots(np.arange(self.num_robots), 0, leader)
+            self._start = first, leader, slots, self.shape_offsets[first][slots]
+        first, leader, slots, offsets = self._start
         self.leader[ids] = leader
         self.slots[ids] = slots
         self.active_zone[ids] = first
-        offsets = self.shape_offsets[first][slots]
         self.offset_start[ids] = offsets
         self.offset_target[ids] = offsets
 
     def _enter_start_zone(self, ids):
         """The zone holding the actual start centre is the active one, without a switch event:
         its specialist leads from the start (``current_zone`` is set)."""
-        for b, z in zip(ids, self.current_zone[ids]):
-            if z != zones.NO_ZONE and z != self.active_zone[b]:
-                self._switch(b, int(z))
-                self.offset_start[b] = self.offset_target[b]
-            self._before_switch[b] = None
+        zone = self.current_zone[ids]
+        moved = (zone != zones.NO_ZONE) & (zone != self.active_zone[ids])
+        if moved.any():
+            envs = ids[moved]
+            self._switch(envs, zone[moved])
+            self.offset_start[envs] = self.offset_target[envs]
+        self._prior_leader[ids] = -1
 
     def _draw_disturbance(self, ids, rngs):
         """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``,
@@ -450,7 +457,8 @@ class Simulation:
             self.time = self.steps * self.dt
             now = self._update_zones()
             entered = (now != zones.NO_ZONE) & (now != self.active_zone)
-        return [self._switch(int(b), int(now[b])) for b in np.flatnonzero(entered)]
+        envs = np.flatnonzero(entered)
+        return self._switch(envs, now[envs]) if len(envs) else []
 
     def _update_zones(self):
         """Set ``current_zone`` from the formation centres; return the zones that count for a
@@ -469,47 +477,57 @@ class Simulation:
             return values
         return np.ascontiguousarray(np.broadcast_to(values, shape), dtype=np.float64)
 
-    def _switch(self, b, zone):
-        """The centre of env ``b`` entered ``zone``: its leader takes over, the group re-forms."""
+    def _switch(self, envs, new_zones):
+        """The centres of environments ``envs`` (an index array) entered ``new_zones``: each
+        zone's leader takes over and the group re-forms.  Returns the switch events."""
         ctl = self.scenario.control
-        old_zone, old_leader = int(self.active_zone[b]), int(self.leader[b])
-        self._before_switch[b] = (old_leader, self.slots[b].copy())
+        old_zones, old_leaders = self.active_zone[envs], self.leader[envs]
+        self._prior_leader[envs] = old_leaders
+        self._prior_slots[envs] = self.slots[envs]
         if ctl.reform_time > 0.0:  # the blend starts from where the slots are now
-            self.offset_start[b] = self.slot_offsets(slice(b, b + 1))[0][0]
+            self.offset_start[envs] = self.slot_offsets(envs)[0]
         else:  # the slots jumped at the last switch: they are at their targets
-            self.offset_start[b] = self.offset_target[b]
-        self.switch_time[b] = self.time[b]
-        self.active_zone[b] = zone
+            self.offset_start[envs] = self.offset_target[envs]
+        self.switch_time[envs] = self.time[envs]
+        self.active_zone[envs] = new_zones
         if ctl.leader_rule == "specialist":
-            new_leader = int(self.specialist[zone])
+            new_leaders = self.specialist[new_zones]
         else:
-            slot0 = self._slot_positions(b, zone)[0]
-            new_leader = zones.choose_leader(ctl.leader_rule, self.capable[zone],
-                                             self.specialist[zone], self.state[b, :, :2], slot0)
-        self._assign(b, new_leader)
-        return dict(env=b, time=float(self.time[b]), step=int(self.steps[b]),
-                    from_zone=self._zone_name(old_zone), to_zone=self._zone_name(zone),
-                    old_leader=old_leader, new_leader=new_leader)
+            new_leaders = np.array([
+                zones.choose_leader(ctl.leader_rule, self.capable[z], self.specialist[z],
+                                    self.state[b, :, :2], self._slot_positions(b, z)[0])
+                for b, z in zip(envs, new_zones)], dtype=np.int64)
+        self._assign(envs, new_leaders)
+        names = self._zone_names
+        return [dict(env=b, time=t, step=k, from_zone=names[z0], to_zone=names[z1],
+                     old_leader=l0, new_leader=l1)
+                for b, t, k, z0, z1, l0, l1 in zip(
+                    envs.tolist(), self.time[envs].tolist(), self.steps[envs].tolist(),
+                    old_zones.tolist(), new_zones.tolist(), old_leaders.tolist(),
+                    new_leaders.tolist())]
 
     def assign_leader(self, b, new_leader):
         """Override the leader chosen at env ``b``'s last switch (for learned leader selection)."""
-        if self._before_switch[b] is None:
+        if self._prior_leader[b] < 0:
             raise ValueError(f"env {b}: no zone switch to assign a leader for")
         if not 0 <= new_leader < self.num_robots:
             raise ValueError(f"new_leader: expected 0..{self.num_robots - 1}, got {new_leader}")
-        self._assign(b, int(new_leader))
+        self._assign(np.array([b]), np.array([int(new_leader)]))
 
-    def _assign(self, b, new_leader):
-        old_leader, old_slots = self._before_switch[b]
-        zone = int(self.active_zone[b])
+    def _assign(self, envs, new_leaders):
+        """``new_leaders`` lead environments ``envs`` after their last switch; the others take
+        slots by the scenario's ``slot_assignment``."""
+        old_leaders, old_slots = self._prior_leader[envs], self._prior_slots[envs]
+        zone = self.active_zone[envs]
         if self.scenario.control.slot_assignment == "exchange":
-            slots = zones.exchange_slots(old_slots, old_leader, new_leader)
+            slots = zones.exchange_slots(old_slots, old_leaders, new_leaders)
         else:
-            slots = zones.min_travel_slots(self.state[b, :, :2], self._slot_positions(b, zone),
-                                           new_leader)
-        self.leader[b] = new_leader
-        self.slots[b] = slots
-        self.offset_target[b] = self.shape_offsets[zone][slots]
+            slots = np.array([zones.min_travel_slots(self.state[b, :, :2],
+                                                     self._slot_positions(b, z), n)
+                              for b, z, n in zip(envs, zone, new_leaders)])
+        self.leader[envs] = new_leaders
+        self.slots[envs] = slots
+        self.offset_target[envs] = self.shape_offsets[zone[:, None], slots]
 
     def _slot_positions(self, b, zone):
         """Where each slot of ``zone``'s shape is now (reference points), ``(N, 2)``."""
@@ -518,9 +536,6 @@ class Simulation:
         pose, _ = formation.formation_references(self.path, self.time[b:b + 1],
                                                  (offs, zero, zero, zero), self.d)
         return pose[0, :, :2]
-
-    def _zone_name(self, z):
-        return None if z == zones.NO_ZONE else self.scenario.zones[z].name
 
     # --- measurements ----------------------------------------------------------------------------
 

@@ -247,9 +247,10 @@ class BatchedFormationEnv:
 
     def _infos(self, m, events):
         sim = self.sim
+        state = sim.state.copy()  # one copy (an autoreset rewrites rows of sim.state in place)
         return dict(
-            pose=sim.state[..., :3].copy(),
-            velocity=sim.state[..., 3:].copy(),
+            pose=state[..., :3],
+            velocity=state[..., 3:],
             zone=sim.current_zone.copy(),
             active_zone=sim.active_zone.copy(),
             leader=sim.leader.copy(),

@@ -54,10 +54,16 @@ def zone_index(points, x_low, y_low, x_high, y_high):
 
 
 def exchange_slots(slot_of_robot, old_leader, new_leader):
-    """The paper's re-formation: old and new leader swap slots (section V.C.3), others stay."""
-    slots = slot_of_robot.copy()
-    slots[old_leader], slots[new_leader] = slot_of_robot[new_leader], slot_of_robot[old_leader]
-    return slots
+    """The paper's re-formation: old and new leader swap slots (section V.C.3), others stay.
+
+    ``slot_of_robot (..., N)``, the leaders ``(...)``: batched over leading dimensions."""
+    before = np.asarray(slot_of_robot)
+    rows = before.reshape(-1, before.shape[-1])
+    old, new = (np.broadcast_to(a, before.shape[:-1]).ravel() for a in (old_leader, new_leader))
+    k = np.arange(len(rows))
+    slots = rows.copy()
+    slots[k, old], slots[k, new] = rows[k, new], rows[k, old]
+    return slots.reshape(before.shape)
 
 
 def min_travel_slots(positions, slot_positions, new_leader):
