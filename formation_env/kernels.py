@@ -9,12 +9,15 @@ the batch (:func:`advance`) and one evaluates it (:func:`evaluate`).
 Bit for bit, because every line below is a numpy expression of the definition written for one
 element, *in the same order of operations* (the comments name the numpy function mirrored):
 numba compiles without fastmath, so its arithmetic is IEEE with no reassociation and no fused
-multiply-add, as numpy's.  Only functions whose numpy and libm results agree on every input are
-used: ``sqrt``, ``sin``, ``cos`` and ``mod`` (numpy's vectorised ``tanh``, ``exp``,
-``arctan2`` and ``power`` differ from libm in the last bit, so the friction model, which uses
-``tanh``, stays in numpy and the reference heading angle is not computed here); sums over the
-robots replay numpy's pairwise summation (:func:`_numpy_sum`, up to :data:`MAX_ROBOTS` robots).
-``tests/test_kernels.py`` checks the equality on every scenario feature.
+multiply-add, as numpy's; clips and maxima keep NaN as numpy's do.  Only functions whose numpy
+and libm results agree bit for bit are used: ``sqrt`` (exact), ``sin``, ``cos`` and ``mod``
+(equal on 10^5 random arguments here: numpy's float64 ``sin``/``cos`` are glibc's).  Numpy's
+vectorised ``tanh``, ``exp``, ``arctan2`` and ``power`` differ from libm in the last bit, so
+friction (``tanh``) is stepped by numpy, the reference heading angle is not computed here and
+``formation.slot_curve`` writes ``w**3`` as ``w * w * w``.  Sums over the robots replay numpy's
+pairwise summation (:func:`_numpy_sum`).  ``tests/test_kernels.py`` checks the equality on
+every scenario feature; on a platform whose numpy computes ``sin``/``cos`` its own way, it
+would show the difference.
 """
 
 from __future__ import annotations
@@ -30,7 +33,9 @@ _jit = numba.njit(cache=True, nogil=True)
 _MIN_SPEED2 = MIN_SPEED**2  # the very float formation.py uses
 
 
-MAX_ROBOTS = 128  # numpy sums up to 128 numbers in one block; the kernels replay that case
+# numpy sums up to 128 numbers in one block and recurses beyond; the kernels replay the block
+# only (a recursive version crashed here when numba loaded it back from its cache)
+MAX_ROBOTS = 128
 
 
 @_jit
@@ -94,9 +99,8 @@ def advance(state, heading, torque, time, steps, active_zone, mbar_v, mbar_w, co
     for b in range(B):
         for i in range(N):
             # Simulation.step: clip, then the disturbance torque
-            tr, tl = torque[b, i, 0], torque[b, i, 1]
-            tr = min(max(tr, -torque_limit), torque_limit)
-            tl = min(max(tl, -torque_limit), torque_limit)
+            tr = _clip(torque[b, i, 0], torque_limit)
+            tl = _clip(torque[b, i, 1], torque_limit)
             if disturbed:
                 dist = disturbance[b, i]
                 tr = tr + (dist[0, 0] + dist[1, 0] * math.sin(
@@ -146,6 +150,12 @@ def advance(state, heading, torque, time, steps, active_zone, mbar_v, mbar_w, co
 
 
 @_jit
+def _clip(x, limit):
+    """``np.minimum(np.maximum(x, -limit), limit)``, NaN kept (as numpy keeps it)."""
+    return -limit if x < -limit else (limit if x > limit else x)
+
+
+@_jit
 def _wrap_angle(th):
     """robot.wrap_angle: ``pi - mod(pi - th, 2 pi)``; the ``mod`` (a slow call) is skipped
     where it returns its argument (numpy's ``fmod``-based remainder of ``0 < x < 2 pi``)."""
@@ -190,8 +200,9 @@ def _cos_sin(memo, r, th):
     """``(cos th, sin th)`` of robot ``r`` (``b * N + i``), remembered in ``memo (3, B * N)``
     rows ``(theta, cos, sin)``: a step's end, the evaluation after it and the next step's first
     RK4 stage need the same ones (keyed by the exact angle, so the memo cannot go stale)."""
-    if memo[0, r] != th:
-        memo[0, r], memo[1, r], memo[2, r] = th, math.cos(th), math.sin(th)
+    key = memo[0, r]
+    if key != th or (th == 0.0 and math.copysign(1.0, key) != math.copysign(1.0, th)):
+        memo[0, r], memo[1, r], memo[2, r] = th, math.cos(th), math.sin(th)  # sin(-0) = -0
     return memo[1, r], memo[2, r]
 
 
@@ -320,7 +331,8 @@ def evaluate(state, heading, frame_table, frame_rows, offsets, rate1, rate2, rat
                     robot_collision[b, i] = robot_collision[b, j] = True
                 nan = nan or sep != sep
                 nearest = min(nearest, sep)
-                depth = max(reach - sep, 0.0)
+                depth = reach - sep
+                depth = 0.0 if depth < 0.0 else depth  # np.maximum(., 0): NaN kept
                 depth2[p] = depth * depth
                 p += 1
         min_separation[b] = np.nan if nan else nearest

@@ -22,6 +22,9 @@ def test_quick_benchmark_produces_positive_finite_figures(tmp_path):
         for fig in res[group].values():
             figures += [fig["rate"], fig["peak_memory_bytes"], fig["episode_steps"]]
     assert set(res["batched"]) >= {"1", "64"} and set(res["scaling"]) >= {"3", "10"}
+    if res["machine"]["backend"] == "numba":  # the numpy backend measured beside it
+        assert set(res["numpy_backend"]) == {"parallel_env", "batched/64"}
+        figures += [fig["rate"] for fig in res["numpy_backend"].values()]
     assert all(math.isfinite(x) and x > 0 for x in figures), figures
     text = out.read_text()
     assert "python -m benchmarks.bench" in text and res["machine"]["numpy"] in text

@@ -31,6 +31,12 @@ def with_path(name, path):
     return parse_scenario(raw)
 
 
+def same_bits(a, b):
+    """Equal dtype, shape and bytes: -0.0 differs from 0.0 (np.array_equal would not say)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
 def assert_same_runs(scenario, num_envs=4, steps=300, seed=0, poses=None):
     """Step a numpy and a numba simulation side by side; every array equal at every step."""
     sims = [Simulation(scenario, num_envs, backend=b) for b in ("numpy", "numba")]
@@ -51,15 +57,14 @@ def assert_same_runs(scenario, num_envs=4, steps=300, seed=0, poses=None):
         switches += len(events[0])
         for name in ("state", "time", "steps", "current_zone", "active_zone", "leader", "slots"):
             a, b = (getattr(s, name) for s in sims)
-            assert np.array_equal(a, b), f"step {k}: {name} differs by {np.abs(a - b).max()}"
+            assert same_bits(a, b), f"step {k}: {name} differs by {np.abs(a - b).max()}"
         (obs_a, m_a, r_a), (obs_b, m_b, r_b) = (s.evaluate(np.clip(action, -1, 1)) for s in sims)
         assert obs_b.dtype == np.float32 and obs_b.shape == obs_a.shape
-        assert np.array_equal(obs_a, obs_b), f"step {k}: observations differ"
-        assert np.array_equal(r_a, r_b), f"step {k}: rewards differ"
+        assert same_bits(obs_a, obs_b), f"step {k}: observations differ"
+        assert same_bits(r_a, r_b), f"step {k}: rewards differ"
         assert list(m_a) == list(m_b)
         for key in m_a:
-            assert m_a[key].dtype == m_b[key].dtype, key
-            assert np.array_equal(m_a[key], m_b[key]), f"step {k}: {key} differs"
+            assert same_bits(m_a[key], m_b[key]), f"step {k}: {key} differs"
         done = m_a["collision"] | m_a["path_complete"] | (sims[0].steps >= 450)
         if done.any():
             resets += int(done.sum())
@@ -157,7 +162,7 @@ def test_envs_take_the_backend_and_agree():
         action = rng.uniform(-1, 1, (8, 3, 2))
         steps = [e.step(action) for e in envs]
         for a, b in zip(steps[0][:4], steps[1][:4], strict=True):
-            assert np.array_equal(a, b)
+            assert same_bits(a, b)
         outs.append(steps[1][0])
     assert np.isfinite(np.array(outs)).all()
     env = formation_env.parallel_env("paper", backend="numba")
