@@ -34,10 +34,13 @@ Raw batched API: :class:`BatchedFormationEnv`
 * Autoreset, *same-step* (the convention of stable-baselines3 and of Gymnasium 1.x's
   ``AutoresetMode.SAME_STEP``): an environment whose episode ended in this step is reset at once
   (with its generator, no new seed), and ``obs[b]`` is the first observation of its next
-  episode.  ``infos["final_obs"] (B, N, obs_dim)`` holds every environment's observation
-  *before* any reset, and ``infos["_final_obs"] (B,)`` marks the environments that were reset
-  (``= terminated | truncated``).  Every other entry of ``infos`` describes the step just taken,
-  before any reset (so it is the "final info" of the ended episodes): ``pose (B, N, 3)``,
+  episode.  As in Gymnasium 1.x, ``infos["_final_obs"] (B,)`` marks the environments that were
+  reset (``= terminated | truncated``) and ``infos["final_obs"]`` is a ``(B,)`` object array
+  holding, for each of them, its last observation ``(N, obs_dim)`` before the reset (``None``
+  for the others, whose observation did not change; not copying the whole batch saves a copy
+  of ``B * N * obs_dim`` floats per step).  Every other entry of ``infos`` describes the step
+  just taken, before any reset (so it is the "final info" of the ended episodes):
+  ``pose (B, N, 3)``,
   ``velocity (B, N, 2)``, ``zone``, ``active_zone``, ``leader (B,)`` indices (``-1``: no zone;
   names in ``zone_names``, robots ``robot_<i>``), ``min_separation``, ``collision``,
   ``formation_error``, ``task_led (B,)``, ``tracking_error (B, N)``, ``episode_step (B,)`` and
@@ -82,7 +85,8 @@ slots); ``max_cycles`` steps before truncation (``None``: ``scenario.max_steps``
 
 Version history
 ---------------
-* v0: initial release.
+* v0: initial release.  ``infos["final_obs"]``, first a ``(B, N, obs_dim)`` array, is the
+  ``(B,)`` object array of Gymnasium 1.x's same-step autoreset since the numba backend.
 """
 
 from __future__ import annotations
@@ -169,12 +173,14 @@ class BatchedFormationEnv:
         terminated, truncated = sim.episode_end(m, self.max_cycles)
         infos = self._infos(m, events)
         done = terminated | truncated
-        infos["final_obs"], infos["_final_obs"] = obs, done
+        final = np.full(self.num_envs, None, dtype=object)  # Gymnasium 1.x's same-step form
         if done.any():
             ids = np.flatnonzero(done)
+            for b in ids:
+                final[b] = obs[b].copy()
             sim.reset(env_ids=ids)
-            obs = obs.copy()
-            obs[ids] = self._first_observations(ids)
+            obs[ids] = self._first_observations(ids)  # obs is this step's own new array
+        infos["final_obs"], infos["_final_obs"] = final, done
         self._obs = obs
         return obs, rewards, terminated, truncated, infos
 
@@ -325,7 +331,7 @@ def _vec_env_class():
             for b in np.flatnonzero(done):
                 time_limit = bool(truncated[b])
                 for i in range(n):
-                    slot_infos[b * n + i] = {"terminal_observation": final[b, i].copy(),
+                    slot_infos[b * n + i] = {"terminal_observation": final[b][i].copy(),
                                              "TimeLimit.truncated": time_limit}
             return (obs.reshape(self.num_envs, self.obs_dim),
                     rewards.reshape(-1).astype(np.float32), np.repeat(done, n), slot_infos)

@@ -42,7 +42,10 @@ def compare_with_parallel_envs(scenario, num_envs, steps, seed, action_scale=1.1
         for b, e in enumerate(envs):
             o, r, te, tr, inf = e.step({a: act[b, i] for i, a in enumerate(names)})
             first = inf[names[0]]
-            assert np.array_equal(infos["final_obs"][b], stack(o, names)), (t, b)
+            if infos["_final_obs"][b]:
+                assert np.array_equal(infos["final_obs"][b], stack(o, names)), (t, b)
+            else:
+                assert infos["final_obs"][b] is None, (t, b)
             assert np.array_equal(rewards[b], [r[a] for a in names]), (t, b)
             assert (terminated[b], truncated[b]) == (te[names[0]], tr[names[0]]), (t, b)
             assert np.array_equal(infos["pose"][b], [inf[a]["pose"] for a in names])
@@ -54,7 +57,7 @@ def compare_with_parallel_envs(scenario, num_envs, steps, seed, action_scale=1.1
                 o, _ = e.reset()
                 assert np.array_equal(obs[b], stack(o, names)), ("autoreset", t, b)
             else:
-                assert np.array_equal(obs[b], infos["final_obs"][b])
+                assert np.array_equal(obs[b], stack(o, names)), (t, b)
     return ends
 
 
