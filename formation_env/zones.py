@@ -56,14 +56,13 @@ def zone_index(points, x_low, y_low, x_high, y_high):
 def exchange_slots(slot_of_robot, old_leader, new_leader):
     """The paper's re-formation: old and new leader swap slots (section V.C.3), others stay.
 
-    ``slot_of_robot (..., N)``, the leaders ``(...)``: batched over leading dimensions."""
+    ``slot_of_robot (N,)`` and two leaders, or ``(E, N)`` and two ``(E,)`` arrays of leaders."""
     before = np.asarray(slot_of_robot)
-    rows = before.reshape(-1, before.shape[-1])
-    old, new = (np.broadcast_to(a, before.shape[:-1]).ravel() for a in (old_leader, new_leader))
-    k = np.arange(len(rows))
-    slots = rows.copy()
-    slots[k, old], slots[k, new] = rows[k, new], rows[k, old]
-    return slots.reshape(before.shape)
+    rows = () if before.ndim == 1 else (np.arange(len(before)),)
+    old, new = rows + (old_leader,), rows + (new_leader,)
+    slots = before.copy()
+    slots[old], slots[new] = before[new], before[old]
+    return slots
 
 
 def min_travel_slots(positions, slot_positions, new_leader):
