@@ -44,6 +44,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 import formation_env  # noqa: E402
+from benchmarks.peers import uniform_actions  # noqa: E402
 from formation_env import formation  # noqa: E402
 from formation_env import sim as simulation  # noqa: E402
 
@@ -125,7 +126,7 @@ def parallel_env_runner(warmup, seed=0, stats=None, backend=None):
     agents = env.possible_agents
     n = len(agents)
     rng = np.random.default_rng(seed)
-    block = rng.uniform(-1.0, 1.0, (ACTION_BLOCK, n, 2)).astype(np.float32)
+    block = uniform_actions(rng, np.empty((ACTION_BLOCK, n, 2), dtype=np.float32))
     env.reset(seed=seed)
     state = {"i": 0} if stats is None else stats
     state.update(i=0, episodes=0, steps=0)
@@ -133,7 +134,7 @@ def parallel_env_runner(warmup, seed=0, stats=None, backend=None):
     def step():
         i = state["i"]
         if i == ACTION_BLOCK:
-            block[...] = rng.uniform(-1.0, 1.0, block.shape)
+            uniform_actions(rng, block)
             i = 0
         row = block[i]
         state["i"] = i + 1
@@ -152,7 +153,7 @@ def batched_runner(scenario, num_envs, warmup, seed=0, stats=None, backend=None)
     B, N = venv.num_envs, venv.num_robots
     rng = np.random.default_rng(seed)
     block_len = max(1, min(ACTION_BLOCK, (1 << 21) // (B * N * 2)))
-    block = rng.uniform(-1.0, 1.0, (block_len, B, N, 2)).astype(np.float32)
+    block = uniform_actions(rng, np.empty((block_len, B, N, 2), dtype=np.float32))
     venv.reset(seed=seed)
     state = {} if stats is None else stats
     state.update(i=0, ends=0, steps=0, num_envs=B, num_robots=N, obs_dim=venv.obs_dim)
@@ -160,7 +161,7 @@ def batched_runner(scenario, num_envs, warmup, seed=0, stats=None, backend=None)
     def step():
         i = state["i"]
         if i == block_len:
-            block[...] = rng.uniform(-1.0, 1.0, block.shape)
+            uniform_actions(rng, block)
             i = 0
         state["i"] = i + 1
         _, _, term, trunc, _ = venv.step(block[i])

@@ -29,6 +29,7 @@ import numpy as np
 
 __all__ = [
     "available",
+    "uniform_actions",
     "mpe2_parallel_env_steps_per_s",
     "vmas_agent_steps_per_s",
     "vmas_env_steps_per_s",
@@ -38,6 +39,15 @@ N_AGENTS = 3
 MPE2_MAX_CYCLES = 25
 WARMUP_S = 0.25
 ACTION_BLOCK = 1024  # steps of actions pre-sampled per numpy call
+
+
+def uniform_actions(rng, out, bound=1.0):
+    """Fill the float32 array ``out`` in place with actions uniform in ``[-bound, bound)``:
+    one RNG call and no float64 temporary (the shared action-sampling cost of every runner)."""
+    rng.random(out=out, dtype=np.float32)
+    out *= np.float32(2.0 * bound)
+    out -= np.float32(bound)
+    return out
 
 
 def available() -> dict[str, bool]:
@@ -168,8 +178,8 @@ def _vmas_run(num_envs: int, seconds: float, seed: int):
         block_len = max(1, min(ACTION_BLOCK, (1 << 22) // (num_envs * n * act_dim)))
 
         def new_block():
-            a = rng.uniform(-u_range, u_range, (block_len, n, num_envs, act_dim))
-            return torch.from_numpy(a.astype(np.float32))
+            a = np.empty((block_len, n, num_envs, act_dim), dtype=np.float32)
+            return torch.from_numpy(uniform_actions(rng, a, u_range))
 
         def run(duration):
             block = new_block()
