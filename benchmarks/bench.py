@@ -448,19 +448,26 @@ friction, margins, leader and slot rules, formations outside every zone, 3 to 10
 B = 1024) and requires every state, observation, reward and measurement to be equal, bit for
 bit, at every step; the package imports and runs without numba (tested in a subprocess).
 
-- **Small batches (the ParallelEnv)**: the step is two compiled calls (~10 us) plus the
-  PettingZoo API (dicts of actions, observations, rewards and infos, the action checks).
-- **Large batches (B >= 1024)**: the floor is libm's `sincos`: four per robot and step (RK4
-  stages 2-4 and the new heading; the first stage and the evaluation reuse the last one, kept in
-  a memo keyed by the exact angle), ~45 % of a step.  The rest is RK4 arithmetic, the
-  observation writes, Python for the rare events (leader switches, autoresets) and the infos'
-  copies.  Autoresets reuse the scenario start (its poses and zone, computed once) and its first
-  observation; undisturbed scenarios only advance the generators at reset.
+- **Small batches (the ParallelEnv)**: `Simulation.step` and `evaluate` take ~5 and ~10 us
+  for one environment; the rest of a ParallelEnv step (~35 us in all) is the PettingZoo API:
+  the action checks and the dicts of observations, rewards and infos.
+- **Large batches (B >= 1024)**: the floor is libm's `sincos`, four per robot and step (RK4
+  stages 2-4 and the new heading; the first stage and the evaluation reuse the last one, kept
+  in a memo keyed by the exact angle).  In a test build with a polynomial in its place (not
+  bit-exact), `advance` at B = 1024 took ~120 us instead of ~350 us.  Then come the RK4
+  arithmetic, the observation writes, and Python for the events: the leader switches of all
+  environments handled at once, autoresets from the scenario start (its state, zone and first
+  observation computed once; undisturbed scenarios only advance the generators), the infos'
+  copy of the state.  The reset environments' final observations are copied one by one, not
+  the whole batch.
 - **Many robots (N = 100)**: each robot observes its 99 neighbours (411 floats) and each
-  environment has 4950 pairs: about 2.6 M float32 writes and 0.6 M square roots per step of
+  environment has 4950 pairs: ~2.6 M float32 writes and ~0.6 M square roots per step of
   B = 64.
 - The kernels take at most 128 robots (numpy sums more in several blocks); larger formations
   use numpy (`backend="auto"`).
+- Tried and dropped, as slower here: integrating robots in chunks, stage by stage (so the
+  arithmetic could vectorise between the `sincos` calls), and pair and neighbour loops split
+  into branch-free passes.
 """
 
 

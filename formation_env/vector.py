@@ -40,12 +40,11 @@ Raw batched API: :class:`BatchedFormationEnv`
   for the others, whose observation did not change; not copying the whole batch saves a copy
   of ``B * N * obs_dim`` floats per step).  Every other entry of ``infos`` describes the step
   just taken, before any reset (so it is the "final info" of the ended episodes):
-  ``pose (B, N, 3)``,
-  ``velocity (B, N, 2)``, ``zone``, ``active_zone``, ``leader (B,)`` indices (``-1``: no zone;
-  names in ``zone_names``, robots ``robot_<i>``), ``min_separation``, ``collision``,
-  ``formation_error``, ``task_led (B,)``, ``tracking_error (B, N)``, ``episode_step (B,)`` and
-  ``switch_events``, a list of the step's leader switches (dicts with ``env``, ``time``,
-  ``step``, ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader``).
+  ``pose (B, N, 3)``, ``velocity (B, N, 2)``, ``zone``, ``active_zone``, ``leader (B,)``
+  indices (``-1``: no zone; names in ``zone_names``, robots ``robot_<i>``), ``min_separation``,
+  ``collision``, ``formation_error``, ``task_led (B,)``, ``tracking_error (B, N)``,
+  ``episode_step (B,)`` and ``switch_events``, a list of the step's leader switches (dicts with
+  ``env``, ``time``, ``step``, ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader``).
 * ``action_fn(obs, actions) -> actions``: an optional hook applied to the actions before they
   are clipped and stepped, given the observations ``(B, N, obs_dim)`` the actions were chosen
   from, e.g. a residual on the paper's controller::
@@ -173,7 +172,7 @@ class BatchedFormationEnv:
         terminated, truncated = sim.episode_end(m, self.max_cycles)
         infos = self._infos(m, events)
         done = terminated | truncated
-        final = np.full(self.num_envs, None, dtype=object)  # Gymnasium 1.x's same-step form
+        final = np.empty(self.num_envs, dtype=object)  # all None: Gymnasium 1.x's same-step form
         if done.any():
             ids = np.flatnonzero(done)
             for b in ids:
