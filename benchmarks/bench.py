@@ -449,8 +449,9 @@ B = 1024) and requires every state, observation, reward and measurement to be eq
 bit, at every step; the package imports and runs without numba (tested in a subprocess).
 
 - **Small batches (the ParallelEnv)**: `Simulation.step` and `evaluate` take ~5 and ~10 us
-  for one environment; the rest of a ParallelEnv step (~35 us in all) is the PettingZoo API:
-  the action checks and the dicts of observations, rewards and infos.
+  for one environment, of a ParallelEnv step of ~37 us (best of five runs, zero actions); the
+  rest is the PettingZoo API: the action checks and the dicts of observations, rewards and
+  infos.
 - **Large batches (B >= 1024)**: the floor is libm's `sincos`, four per robot and step (RK4
   stages 2-4 and the new heading; the first stage and the evaluation reuse the last one, kept
   in a memo keyed by the exact angle).  In a test build with a polynomial in its place (not
