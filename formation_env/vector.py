@@ -175,8 +175,8 @@ class BatchedFormationEnv:
         final = np.empty(self.num_envs, dtype=object)  # all None: Gymnasium 1.x's same-step form
         if done.any():
             ids = np.flatnonzero(done)
-            for b in ids:
-                final[b] = obs[b].copy()
+            for b, rows in zip(ids, obs[ids]):  # one copy of the reset environments' rows
+                final[b] = rows
             sim.reset(env_ids=ids)
             obs[ids] = self._first_observations(ids)  # obs is this step's own new array
         infos["final_obs"], infos["_final_obs"] = final, done
