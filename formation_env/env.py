@@ -570,10 +570,21 @@ class FormationAECEnv(parallel_to_aec_wrapper):
         super().step(action)
 
 
+class FormationOrderEnforcingWrapper(OrderEnforcingWrapper):
+    """PettingZoo's ``OrderEnforcingWrapper``, except that ``step`` before the first ``reset``
+    raises ``ValueError``, as the ParallelEnv's does (PettingZoo's own raises
+    ``AssertionError``)."""
+
+    def step(self, action):
+        if not self._has_reset:
+            raise ValueError("step: call reset() before the first step()")
+        super().step(action)
+
+
 def env(scenario="paper", render_mode=None, max_cycles=None, backend=None, **overrides):
     """The AEC version: :class:`FormationAECEnv` (``parallel_to_aec`` of :func:`parallel_env`,
-    checking each action as it is given) in PettingZoo's ``OrderEnforcingWrapper``."""
-    return OrderEnforcingWrapper(FormationAECEnv(parallel_env(
+    checking each action as it is given) in :class:`FormationOrderEnforcingWrapper`."""
+    return FormationOrderEnforcingWrapper(FormationAECEnv(parallel_env(
         scenario, render_mode=render_mode, max_cycles=max_cycles, backend=backend,
         **overrides)))
 

@@ -447,6 +447,11 @@ def test_aec_bad_action_names_the_agent():
 
 
 def test_step_outside_an_episode_raises():
+    a = env("paper")  # PettingZoo's order wrapper would raise an AssertionError here
+    with pytest.raises(ValueError, match=r"step: call reset\(\) before the first step"):
+        a.step(np.zeros(2, np.float32))
+    a.reset(seed=0)
+    a.step(np.zeros(2, np.float32))
     e = parallel_env("paper", max_cycles=2)
     with pytest.raises(ValueError, match="reset"):
         e.step(zero_actions())
