@@ -267,7 +267,6 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
                            else self._max_cycles_arg)
         self.metadata = {**type(self).metadata,
                          "render_fps": int(min(max(round(1.0 / self.dt), 1), MAX_RENDER_FPS))}
-        self._zone_names = [z.name for z in scenario.zones] + [None]  # index -1 -> None
         if self.render_mode is not None:
             if self._renderer is not None:
                 self._renderer.close()
@@ -478,8 +477,8 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         state = sim.state[0].tolist()
         tracking = m["tracking_error"][0].tolist()
         shared = dict(
-            zone=self._zone_names[int(sim.current_zone[0])],
-            active_zone=self._zone_names[int(sim.active_zone[0])],
+            zone=sim.zone_names[int(sim.current_zone[0])],
+            active_zone=sim.zone_names[int(sim.active_zone[0])],
             leader=names[int(sim.leader[0])],
             min_separation=float(m["min_separation"][0]),
             collision=bool(m["collision"][0]),

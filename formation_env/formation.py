@@ -206,10 +206,11 @@ def smoothstep(tau):
 
 def blended_offsets(start, target, elapsed, duration):
     """Slot offsets moving from ``start`` to ``target`` over ``duration`` seconds after a switch,
-    with their first three time derivatives; ``duration = 0`` jumps at once (the paper), and the
-    rates are then ``None``: exactly zero, so :func:`slot_curve` can skip them."""
+    with their first three time derivatives; ``duration = 0`` jumps at once (the paper): the
+    offsets are then ``target`` itself (not a copy; read them, do not write), and the rates
+    ``None``: exactly zero, so :func:`slot_curve` can skip them."""
     if (duration <= 0.0) if isinstance(duration, float) else np.all(duration <= 0.0):
-        return target.copy(), None, None, None
+        return target, None, None, None
     safe = np.where(duration > 0.0, duration, 1.0)
     tau = np.where(duration > 0.0, elapsed / safe, 1.0)
     s, s1, s2, s3 = smoothstep(tau)

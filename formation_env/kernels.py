@@ -48,7 +48,7 @@ def _numpy_sum(a):
         res = 0.0
         for i in range(n):
             res += a[i]
-        return 0.0 + res
+        return res
     r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
     i = 8
     while i < n - n % 8:

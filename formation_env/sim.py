@@ -212,7 +212,7 @@ class Simulation:
         # leader and slots before each env's last switch (for assign_leader); -1: no switch
         self._prior_leader = np.full(B, -1, dtype=np.int64)
         self._prior_slots = np.zeros((B, N), dtype=np.int64)
-        self._zone_names = [z.name for z in s.zones] + [None]  # index NO_ZONE -> None
+        self.zone_names = [z.name for z in s.zones] + [None]  # index NO_ZONE -> None
         ones = np.ones((B, N))
         self.plant = Plant(self.nominal.mbar_v * ones, self.nominal.mbar_w * ones,
                            self.nominal.coriolis * ones, self.nominal.wheel_radius,
@@ -484,10 +484,7 @@ class Simulation:
         old_zones, old_leaders = self.active_zone[envs], self.leader[envs]
         self._prior_leader[envs] = old_leaders
         self._prior_slots[envs] = self.slots[envs]
-        if ctl.reform_time > 0.0:  # the blend starts from where the slots are now
-            self.offset_start[envs] = self.slot_offsets(envs)[0]
-        else:  # the slots jumped at the last switch: they are at their targets
-            self.offset_start[envs] = self.offset_target[envs]
+        self.offset_start[envs] = self.slot_offsets(envs)[0]  # a blend starts where slots are
         self.switch_time[envs] = self.time[envs]
         self.active_zone[envs] = new_zones
         if ctl.leader_rule == "specialist":
@@ -498,7 +495,7 @@ class Simulation:
                                     self.state[b, :, :2], self._slot_positions(b, z)[0])
                 for b, z in zip(envs, new_zones)], dtype=np.int64)
         self._assign(envs, new_leaders)
-        names = self._zone_names
+        names = self.zone_names
         return [dict(env=b, time=t, step=k, from_zone=names[z0], to_zone=names[z1],
                      old_leader=l0, new_leader=l1)
                 for b, t, k, z0, z1, l0, l1 in zip(
@@ -598,10 +595,7 @@ class Simulation:
             snap = self.snapshot()
             m = self.measurements(snap)
             return self.observations(snap), m, self.rewards(m, action)
-        if self.scenario.control.reform_time > 0.0:
-            offsets, *rates = self.slot_offsets()
-        else:  # the slots jump: the targets, no rates (blended_offsets without its copy)
-            offsets, rates = self.offset_target, [None]
+        offsets, *rates = self.slot_offsets()
         has_rates = rates[0] is not None
         rates = rates if has_rates else [self._no_rates] * 3
         obs, rewards, *values = kernels.evaluate(
