@@ -87,6 +87,23 @@ def _wrap(a):
     return robot.wrap_angle(a)
 
 
+def formation_direction(sim):
+    """``(B, N)``: the direction in which the formation itself carries each robot's slot now,
+    the heading of the frame's rigid motion at the slot's current offset ``o``: the path's
+    heading plus ``atan2(w o_x, V - w o_y)`` (``V, w`` the path's speed and turn rate; on a
+    straight path the path's heading).  A robot's swing is its heading's angle to it: on a
+    circle the slots behind the leader head inward by ``o_x / R`` in a rigid formation, which
+    is no swing."""
+    frame = sim.path_frame()
+    heading = np.arctan2(frame.sin, frame.cos)[:, None]
+    if frame.w is None:
+        return heading + np.zeros((1, sim.num_robots))
+    offsets = sim.slot_offsets()[0]
+    speed = np.sqrt((frame.p[1] ** 2).sum(-1))[:, None]
+    w = frame.w[:, None]
+    return heading + np.arctan2(w * offsets[..., 0], speed - w * offsets[..., 1])
+
+
 def run_case(scenario, seeds, backend=None):
     """One batched episode per seed under the reference controller; the per-switch and
     per-episode figures (module docstring)."""
@@ -119,12 +136,11 @@ def run_case(scenario, seeds, backend=None):
         collided |= m["collision"]
         min_gap = np.minimum(min_gap, m["body_gap"].min(-1))
         min_sep = np.minimum(min_sep, m["min_separation"])
-        frame = sim.path_frame()
-        heading = np.arctan2(frame.sin, frame.cos)[:, None]
+        heading = formation_direction(sim)
         speed_v[k] = sim.state[..., 3]
         swing[k] = np.abs(_wrap(sim.state[..., 2] - heading))
         ref_speed[k] = snap.refs.rates[..., 0].max(-1) / cruise
-        ref_angle[k] = np.abs(_wrap(snap.refs.pose[..., 2] - heading)).max(-1)
+        ref_angle[k] = np.abs(_wrap(snap.refs.pose[..., 2] - heading)).max(-1)  # loops
         form_err[k] = m["formation_error"]
         # the formation error against the final slots (where the transitions end)
         zero = np.zeros_like(sim.offset_target)

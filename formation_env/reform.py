@@ -38,7 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env import control, formation
+from formation_env import control, formation, ops
 
 REFORMS = ("exchange", "blend", "planned")
 LONGITUDINAL, LATERAL = 0, 1
@@ -112,28 +112,51 @@ def bounds_from_model(speed, model, slot_speed=None, torque_share=0.3, min_speed
                   clearance=2.0 * model.body_radius + clearance_margin)
 
 
-def minimum_snap(sigma):
-    """``s = 35 sigma^4 - 84 sigma^5 + 70 sigma^6 - 20 sigma^7`` on [0, 1] (rest to rest, the
-    least integrated squared fourth derivative) and its first three derivatives in ``sigma``;
-    ``s', s'', s'''`` are zero at both ends, so ``s`` is C3 across them."""
-    x = np.clip(sigma, 0.0, 1.0)
+@ops.elementwise
+def _snap(x):
+    """The minimum-snap polynomial ``35 x^4 - 84 x^5 + 70 x^6 - 20 x^7`` of ``x`` in [0, 1],
+    its three derivatives and its integral ``7 x^5 - 14 x^6 + 10 x^7 - 5/2 x^8`` (per
+    element)."""
     y = 1.0 - x
-    x2, x3 = x * x, x * x * x
+    x2 = x * x
+    x3 = x2 * x
     s = x2 * x2 * (35.0 - 84.0 * x + 70.0 * x2 - 20.0 * x3)
     s1 = 140.0 * x3 * y * y * y
     s2 = 420.0 * x2 * y * y * (1.0 - 2.0 * x)
     s3 = 840.0 * x * y * (1.0 - 5.0 * x + 5.0 * x2)
-    return s, s1, s2, s3
+    integral = x2 * x2 * x * (7.0 - 14.0 * x + 10.0 * x2 - 2.5 * x3)
+    return s, s1, s2, s3, integral
+
+
+def minimum_snap(sigma):
+    """``s = 35 sigma^4 - 84 sigma^5 + 70 sigma^6 - 20 sigma^7`` on [0, 1] (rest to rest, the
+    least integrated squared fourth derivative) and its first three derivatives in ``sigma``;
+    ``s', s'', s'''`` are zero at both ends, so ``s`` is C3 across them."""
+    return _snap(np.clip(sigma, 0.0, 1.0))[:4]
 
 
 def minimum_snap_integral(x):
     """``int_0^x s`` of :func:`minimum_snap`: ``7 x^5 - 14 x^6 + 10 x^7 - 5/2 x^8``."""
-    x = np.clip(x, 0.0, 1.0)
-    x2 = x * x
-    return x2 * x2 * x * (7.0 - 14.0 * x + 10.0 * x2 - 2.5 * x2 * x)
+    return _snap(np.clip(x, 0.0, 1.0))[4]
 
 
 RAMP = 0.25  # fraction of a move spent speeding up (and as much slowing down)
+
+
+@ops.elementwise(inline=False)
+def _progress(sigma, ramp):
+    """:func:`smooth_trapezoid` of one element: ``s`` and three derivatives in ``sigma``."""
+    x = ops.clip(sigma, 0.0, 1.0)
+    c = 1.0 / (1.0 - ramp)
+    late = x > 0.5  # by symmetry s(x) = 1 - s(1 - x): evaluate the first half
+    y = ops.select(late, 1.0 - x, x)
+    ramping = y < ramp
+    S, S1, S2, _, integral = _snap(np.minimum(y / ramp, 1.0))
+    s = c * ops.select(ramping, ramp * integral, 0.5 * ramp + (y - ramp))
+    s1 = c * ops.select(ramping, S, 1.0)
+    s2 = c * ops.select(ramping, S1 / ramp, 0.0)
+    s3 = c * ops.select(ramping, S2 / (ramp * ramp), 0.0)
+    return ops.select(late, 1.0 - s, s), s1, ops.select(late, -s2, s2), s3
 
 
 def smooth_trapezoid(sigma, ramp=RAMP):
@@ -144,19 +167,7 @@ def smooth_trapezoid(sigma, ramp=RAMP):
     derivatives in ``sigma``; all three vanish at both ends and ``s`` is C3.  Its peak rate is
     ``1 / (1 - ramp)`` (1.33 at the default), against 2.19 for :func:`minimum_snap` alone, so
     the same speed bound allows a move 1.6 times faster."""
-    x = np.clip(sigma, 0.0, 1.0)
-    c = 1.0 / (1.0 - ramp)
-    late = x > 0.5  # by symmetry s(x) = 1 - s(1 - x): evaluate the first half
-    y = np.where(late, 1.0 - x, x)
-    r = np.minimum(y / ramp, 1.0)
-    ramping = y < ramp
-    S, S1, S2, _ = minimum_snap(r)
-    s = c * np.where(ramping, ramp * minimum_snap_integral(r), 0.5 * ramp + (y - ramp))
-    s1 = c * np.where(ramping, S, 1.0)
-    s2 = c * np.where(ramping, S1 / ramp, 0.0)
-    s3 = c * np.where(ramping, S2 / (ramp * ramp), 0.0)
-    sign = np.where(late, -1.0, 1.0)
-    return np.where(late, 1.0 - s, s), s1, sign * s2, s3
+    return _progress(np.asarray(sigma, dtype=float), ramp)
 
 
 def axis_profile(tau, windows):
@@ -169,22 +180,77 @@ def axis_profile(tau, windows):
     return s, s1 / width, s2 / (width * width), s3 / (width * width * width)
 
 
+@ops.elementwise(inline=False)
+def planned_axis(start, target, elapsed, duration, begin, end):
+    """One robot's planned offset along one axis and its three time derivatives, ``elapsed``
+    seconds into its plan of ``duration`` seconds from ``start`` to ``target``, the axis moving
+    over the window ``[begin, end]`` (fractions of the duration) along :func:`smooth_trapezoid`.
+    Per element (``ops.elementwise``): :func:`planned_offsets` calls it on arrays, and a numba
+    loop may compile it.  After the plan (or with ``duration = 0``) the offset is exactly
+    ``target`` and the rates are zero."""
+    moving = (elapsed < duration) & (duration > 0.0)
+    T = ops.select(moving, duration, 1.0)
+    tau = ops.select(moving, elapsed / T, 1.0)
+    width = ops.select(end > begin, end - begin, 1.0)  # unset windows (no plan): any width
+    s, s1, s2, s3 = _progress((tau - begin) / width, RAMP)
+    gap = target - start
+    scale = 1.0 / (width * T)
+    return (ops.select(moving, start + s * gap, target),
+            ops.select(moving, s1 * gap * scale, 0.0),
+            ops.select(moving, s2 * gap * (scale * scale), 0.0),
+            ops.select(moving, s3 * gap * (scale * scale * scale), 0.0))
+
+
 def planned_offsets(start, target, elapsed, duration, windows):
     """Slot offsets ``(..., N, 2)`` and their first three time derivatives, ``elapsed (...,)``
-    seconds into plans of each robot's ``duration (..., N)`` from ``start`` to ``target``.
-    After its plan (or with ``duration = 0``) a robot's offset is exactly its ``target`` and
-    its rates zero."""
-    elapsed = np.asarray(elapsed)[..., None]
-    moving = (elapsed < duration) & (duration > 0.0)
-    safe = np.where(moving, duration, 1.0)
-    T = safe[..., None]
-    tau = np.where(moving, elapsed / safe, 1.0)[..., None]
-    s, s1, s2, s3 = axis_profile(tau, windows)
-    gap = target - start
-    on = moving[..., None]
-    offsets = np.where(on, start + s * gap, target)
-    return (offsets, np.where(on, s1 * gap / T, 0.0), np.where(on, s2 * gap / T**2, 0.0),
-            np.where(on, s3 * gap / T**3, 0.0))
+    seconds into plans of each robot's ``duration (..., N)`` from ``start`` to ``target``
+    (:func:`planned_axis` per robot and axis, ``windows (..., N, 2, 2)`` = ``[axis, (begin,
+    end)]``).  After its plan (or with ``duration = 0``) a robot's offset is exactly its
+    ``target`` and its rates zero."""
+    elapsed = np.asarray(elapsed, dtype=float)[..., None, None]
+    duration = np.asarray(duration, dtype=float)[..., None]
+    return planned_axis(start, target, elapsed, duration, windows[..., 0], windows[..., 1])
+
+
+def move_time_bound(delta, speed, v_min, v_max, max_heading):
+    """The least duration [s] of a move of a slot offset by ``delta (..., 2)`` (along, across
+    the formation) for a slot cruising at ``speed (...)``, under the convex bounds on the
+    reference point's velocity ``u = (speed + dx/dt, dy/dt)``: ``|u_y| <= tan(max_heading)
+    u_x`` (heading), ``|u| <= v_max`` (speed) and ``u_x >= v_min`` (forward speed).  The set
+    of allowed ``u`` is convex, so a move of duration ``T`` exists iff the mean velocity
+    ``(speed + dx / T, dy / T)`` is in it (a straight move at constant rate, ramps aside):
+
+    * heading: ``T >= (|dy| / tan(max_heading) - dx) / speed``;
+    * speed: ``(speed T + dx)^2 + dy^2 <= v_max^2 T^2``, the larger root of that quadratic;
+    * forward speed: ``T >= -dx / (speed - v_min)`` when moving back.
+
+    The assignment's cost (:func:`assign_slots`); the profile's ramps multiply it by
+    ``1 / (1 - RAMP)``."""
+    dx, dy = delta[..., 0], delta[..., 1]
+    V = np.maximum(speed, 1e-6)
+    heading = (np.abs(dy) / np.tan(max_heading) - dx) / V
+    a = np.maximum(v_max * v_max - V * V, 1e-12)
+    fast = (V * dx + np.sqrt(V * V * dx * dx + a * (dx * dx + dy * dy))) / a
+    back = -dx / np.maximum(V - v_min, 1e-6)
+    return np.maximum(np.maximum(heading, fast), np.maximum(back, 0.0))
+
+
+def assign_slots(cost, leader, leader_slot):
+    """The slots ``(N,)`` that minimise the sum of squared move times ``cost (N robots, N
+    slots)`` (:func:`scipy.optimize.linear_sum_assignment`, the Hungarian method), robot
+    ``leader`` kept in ``leader_slot`` (the leader rule's choice).  Squares favour several
+    short moves over one long one: the slowest move sets the transition's length."""
+    from scipy.optimize import linear_sum_assignment
+
+    n = cost.shape[0]
+    robots = np.array([i for i in range(n) if i != leader], dtype=int)
+    slots = np.array([k for k in range(n) if k != leader_slot], dtype=int)
+    out = np.empty(n, dtype=np.int64)
+    out[leader] = leader_slot
+    if len(robots):
+        r, c = linear_sum_assignment(cost[np.ix_(robots, slots)] ** 2)
+        out[robots[r]] = slots[c]
+    return out
 
 
 def _pattern_windows(start, target):
@@ -194,25 +260,33 @@ def _pattern_windows(start, target):
                     _PATTERN_WINDOWS[:, None, None, 1])
 
 
-def reference_profile(start, target, windows, T, base, d, tau):
-    """The planned references in the formation frame (translating at ``base`` velocity
-    ``(..., N, 2)``) for windows ``(..., N, 2, 2)`` and durations ``T (..., N)``, at fractions
-    ``tau (G, ..., N)`` of each robot's duration: the :class:`formation.References` of
-    :func:`formation.unicycle_reference` and the axle-midpoint curve ``c0``, with a leading
-    ``G`` axis.  Offsets are relative to the moving frame."""
+def reference_profile(start, target, windows, T, base, d, tau, turn=None):
+    """The planned references in the formation frame for windows ``(..., N, 2, 2)`` and
+    durations ``T (..., N)``, at fractions ``tau (G, ..., N)`` of each robot's duration: the
+    :class:`formation.References` of :func:`formation.unicycle_reference`, the axle-midpoint
+    curve ``c0`` and the frame's own velocity at ``c0`` (``rigid``), with a leading ``G`` axis.
+    The frame moves at ``base (..., N, 2)`` and turns at ``turn (...)`` [rad/s] (none: it
+    translates), so a slot at offset ``c0`` moves at ``base + turn x c0 = (b_x - w y,
+    b_y + w x)``; the planned rates add to that (the rotation's acceleration terms are left
+    out: the torque bound has margin for them).  Offsets are relative to the moving frame."""
     Tn = np.maximum(T, 1e-9)[..., None]
     s, s1, s2, s3 = axis_profile(tau[..., None], windows)
     gap = target - start
     c0 = start + s * gap
-    c1 = base + s1 * gap / Tn
+    rigid = base + 0.0 * c0
+    if turn is not None:
+        w = np.asarray(turn, dtype=float)[..., None]
+        rigid = np.stack([base[..., 0] - w * c0[..., 1], base[..., 1] + w * c0[..., 0]], -1)
+    c1 = rigid + s1 * gap / Tn
     c2, c3 = s2 * gap / Tn**2, s3 * gap / Tn**3
-    return formation.unicycle_reference(c0, c1, c2, c3, d), c0
+    return formation.unicycle_reference(c0, c1, c2, c3, d), c0, rigid
 
 
-def _feasible(refs, base, bounds: Bounds, nominal):
-    """Whether references ``(G, ..., N)`` keep every bound at every grid instant: ``(..., N)``."""
+def _feasible(refs, rigid, bounds: Bounds, nominal):
+    """Whether references ``(G, ..., N)`` keep every bound at every grid instant (the heading
+    against the frame's own direction of motion there, ``rigid``): ``(..., N)``."""
     v, w, dv, dw = (refs.rates[..., k] for k in range(4))
-    frame = np.arctan2(base[..., 1], base[..., 0])
+    frame = np.arctan2(rigid[..., 1], rigid[..., 0])
     heading = np.abs(np.angle(np.exp(1j * (refs.pose[..., 2] - frame))))
     torque = control.feedback_linearizing_torque(dv, dw, w, nominal)
     ok = ((v >= bounds.v_min) & (v <= bounds.v_max) & (heading <= bounds.max_heading)
@@ -251,7 +325,7 @@ GRID = np.linspace(0.0, 1.0, 97)
 DURATIONS = 0.5 * 1.06 ** np.arange(90)  # s, candidate durations: 0.5 .. about 95
 
 
-def plan(start, target, base, bounds: Bounds, nominal, d) -> Plan:
+def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     """Plan the transitions from offsets ``start`` to ``target`` ``(E, N, 2)`` for formations
     whose slots move at ``base (E, N, 2)`` [m/s] in the formation frame (``(V, 0)`` on a
     straight path): for each candidate of :data:`PATTERNS`, every robot's shortest feasible
@@ -270,9 +344,9 @@ def plan(start, target, base, bounds: Bounds, nominal, d) -> Plan:
     tau = GRID[:, None, None, None]
     while (hi - lo > 1).any():
         mid = (lo + hi) // 2
-        refs, _ = reference_profile(start, target, windows, DURATIONS[np.maximum(mid, 0)], base,
-                                    d, tau)
-        ok = _feasible(refs, base, bounds, nominal)  # (P, E, N)
+        refs, _, rigid = reference_profile(start, target, windows,
+                                           DURATIONS[np.maximum(mid, 0)], base, d, tau, turn)
+        ok = _feasible(refs, rigid, bounds, nominal)  # (P, E, N)
         search = hi - lo > 1
         hi = np.where(search & ok, mid, hi)
         lo = np.where(search & ~ok, mid, lo)
@@ -284,8 +358,8 @@ def plan(start, target, base, bounds: Bounds, nominal, d) -> Plan:
     # every robot on one time grid over the longest duration
     t = GRID[:, None, None, None] * total[..., None]
     frac = np.where(duration > 0.0, t / np.maximum(duration, 1e-9), 1.0)
-    refs, c0 = reference_profile(start, target, windows, duration, base, d,
-                                 np.minimum(frac, 1.0))
+    refs, c0, _ = reference_profile(start, target, windows, duration, base, d,
+                                    np.minimum(frac, 1.0), turn)
     separation = _separation(refs, c0)  # (2P, E)
     clear = separation >= bounds.clearance
     # clear plans by total duration; otherwise by separation (then duration)

@@ -369,42 +369,86 @@ class Simulation:
                                          elapsed, self.scenario.control.reform_time)
 
     def _interrupt_plans(self, envs):
-        """At a switch of environments ``envs``: a transition still under way keeps going to
-        its end beside the new one, which then starts from its target (so the sum of both
-        keeps the offsets and their three rates continuous).  If an earlier interrupted one
-        is still under way too, the new transition starts from the offsets now instead
-        (continuous in position only); ``reform_restarts`` counts those."""
-        elapsed = self.time[envs] - self.switch_time[envs]
-        running = (elapsed[:, None] < self.reform_duration[envs]).any(-1)
+        """At a switch of environments ``envs``, before the new plan (:meth:`_plan_reform`):
+        plans run one after the other, never together.  A transition still under way keeps
+        going to its end and becomes the *prior* plan; the new transition starts from its
+        target, and waits until it ends (:meth:`_plan_reform` delays it).  If the current
+        transition is itself still waiting for a prior one, it had not moved yet: it is
+        dropped, and the new one waits for that prior plan instead.  The sum that
+        :meth:`slot_offsets` evaluates is then one plan at a time, each within its bounds, and
+        the offsets stay C3 (position, velocity, acceleration and jerk continuous).
+        ``reform_restarts`` counts the switches that came during a transition."""
         start, target, prior, windows, switched = self.prior_plan
-        busy = ((self.time[envs] - switched[envs])[:, None] < prior[envs]).any(-1)
-        keep = envs[running & ~busy]
-        start[keep], target[keep] = self.offset_start[keep], self.offset_target[keep]
+        now = self.time[envs]
+        waiting = ((now - switched[envs])[:, None] < prior[envs]).any(-1)
+        running = ((now - self.switch_time[envs])[:, None] < self.reform_duration[envs]).any(-1)
+        origin = self._plan_origin()
+        keep = envs[running & ~waiting]  # the current plan moves: it completes first
+        start[keep], target[keep] = origin[keep], self.offset_target[keep]
         prior[keep], windows[keep] = self.reform_duration[keep], self.reform_windows[keep]
         switched[keep] = self.switch_time[keep]
         self.offset_start[keep] = self.offset_target[keep]
-        prior[envs[busy]] = 0.0  # the restart: offset_start holds the offsets now
-        self.reform_restarts += int(busy.sum())
+        drop = envs[waiting]  # the current plan waits: the new one starts where the prior ends
+        self.offset_start[drop] = target[drop]
+        self.reform_restarts += int((running | waiting).sum())
+
+    def _plan_origin(self):
+        """Where each environment's current planned transition started ``(B, N, 2)`` (kept by
+        :meth:`_plan_reform`; ``offset_start`` is overwritten at a switch)."""
+        origin = self.__dict__.get("_reform_origin")
+        if origin is None or origin.shape != self.offset_start.shape:
+            origin = self._reform_origin = self.offset_start.copy()
+        return origin
 
     def _plan_reform(self, envs):
-        """Plan the transitions of environments ``envs`` from ``offset_start`` to
-        ``offset_target`` (:func:`formation_env.reform.plan`), once per distinct case."""
+        """Plan the transitions of environments ``envs`` from ``offset_start`` to their new
+        slots (:func:`formation_env.reform.plan`), once per distinct case.
+
+        The leader keeps the slot its rule gave it; the others are dealt the active shape's
+        other slots by the least sum of squared move times (:func:`reform.assign_slots` of
+        :func:`reform.move_time_bound`), which updates ``slots`` and ``offset_target``.  A
+        transition waits for a prior one still under way (:meth:`_interrupt_plans`): every
+        robot's plan is delayed by its remaining time."""
         frame = self.path_frame(envs)
         speed = np.sqrt((frame.p[1] ** 2).sum(-1))  # (E,)
         turn = np.zeros_like(speed) if frame.w is None else frame.w
-        start, target = self.offset_start[envs], self.offset_target[envs]
-        # a slot at lateral offset y moves at V - w y on a turn: the slower of start and target
-        inward = np.maximum(turn[:, None] * start[..., 1], turn[:, None] * target[..., 1])
+        start = self.offset_start[envs]
+        shapes = self.shape_offsets[self.active_zone[envs]]  # (E, N slots, 2)
+        # the slot offsets' cruise speeds: a slot at lateral offset y moves at V - w y on a turn
+        at_slot = speed[:, None] - turn[:, None] * shapes[..., 1]  # (E, N slots)
+        at_start = speed[:, None] - turn[:, None] * start[..., 1]  # (E, N robots)
+        pair_speed = np.maximum(np.minimum(at_start[:, :, None], at_slot[:, None]), 1e-3)
+        probe = reform.bounds_from_model(speed, self.scenario.model)
+        cost = reform.move_time_bound(shapes[:, None] - start[:, :, None], pair_speed,
+                                      probe.v_min[..., None] * pair_speed / speed[:, None, None],
+                                      probe.v_max[..., None], probe.max_heading)
+        leaders = self.leader[envs]
+        for e, b in enumerate(envs):
+            self.slots[b] = reform.assign_slots(cost[e], leaders[e],
+                                                self.slots[b, leaders[e]])
+        target = self.offset_target[envs] = np.take_along_axis(
+            shapes, self.slots[envs][..., None], 1)
+        slot_speed = np.maximum(np.minimum(at_start, np.take_along_axis(
+            at_slot, self.slots[envs], 1)), 1e-3)  # (E, N): the slower of start and target
         base = np.zeros_like(start)
-        base[..., 0] = np.maximum(speed[:, None] - inward, 1e-3)
+        base[..., 0] = speed[:, None]
         key = np.concatenate([start.reshape(len(envs), -1), target.reshape(len(envs), -1),
-                              base[..., 0]], -1)
+                              slot_speed, turn[:, None]], -1)
         _, first, which = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        bounds = reform.bounds_from_model(speed[first], self.scenario.model, base[first, :, 0])
+        bounds = reform.bounds_from_model(speed[first], self.scenario.model, slot_speed[first])
         plan = reform.plan(start[first], target[first], base[first], bounds, self.nominal,
-                           self.d)
-        self.reform_duration[envs] = plan.duration[which.ravel()]
-        self.reform_windows[envs] = plan.windows[which.ravel()]
+                           self.d, turn[first])
+        duration, windows = plan.duration[which.ravel()], plan.windows[which.ravel()]
+        # wait for a prior plan still under way: shift every moving robot's windows
+        _, _, prior, _, switched = self.prior_plan
+        delay = np.maximum(prior[envs] - (self.time[envs] - switched[envs])[:, None], 0.0)
+        delay = np.where(delay.max(-1) > 0.0, delay.max(-1), 0.0)[:, None]  # (E, 1)
+        total = np.where(duration > 0.0, duration + delay, 0.0)
+        scale = np.where(total > 0.0, duration / np.maximum(total, 1e-12), 1.0)
+        lag = np.where(total > 0.0, delay / np.maximum(total, 1e-12), 0.0)
+        self.reform_windows[envs] = lag[..., None, None] + scale[..., None, None] * windows
+        self.reform_duration[envs] = total
+        self._plan_origin()[envs] = start
 
     def path_frame(self, ids=slice(None)) -> formation.PathFrame:
         """The leader path's frame at the envs' current times."""

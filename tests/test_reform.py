@@ -71,7 +71,7 @@ def test_planned_references_keep_the_model_bounds_over_random_switches():
         bounds = reform.bounds_from_model(np.array([speed]), MODEL)
         p = reform.plan(start[None], target[None], base, bounds, NOMINAL, D)
         tau = np.linspace(0.0, 1.0, 1001)[:, None, None]
-        refs, _ = reform.reference_profile(start[None], target[None], p.windows, p.duration,
+        refs, _, _ = reform.reference_profile(start[None], target[None], p.windows, p.duration,
                                            base, D, np.broadcast_to(tau, (1001, 1, len(start))))
         v, w, dv, dw = (refs.rates[..., k] for k in range(4))
         moving = p.duration > 0
