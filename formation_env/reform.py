@@ -80,6 +80,7 @@ class Bounds(NamedTuple):
     max_turn_rate: float  # rad/s
     max_torque: float  # N m, largest feed-forward wheel torque of the reference
     clearance: float  # m, least distance between any two planned reference points or bodies
+    min_clearance: float = 0.0  # m, the least accepted when no plan keeps ``clearance``
 
 
 MAX_HEADING = np.radians(42.0)  # rad, the plans' heading limit against the formation's
@@ -87,7 +88,7 @@ MAX_HEADING = np.radians(42.0)  # rad, the plans' heading limit against the form
 
 def bounds_from_model(speed, model, slot_speed=None, torque_share=0.3, min_speed_ratio=0.2,
                       max_speed_ratio=1.8, max_heading=MAX_HEADING,
-                      clearance_margin=0.7) -> Bounds:
+                      clearance_margin=0.7, min_clearance_margin=0.35) -> Bounds:
     """Bounds for formations cruising at ``speed`` [m/s] (a number or one per environment,
     ``(E,)``) with robot ``model`` (``scenario.Model``).
 
@@ -109,7 +110,8 @@ def bounds_from_model(speed, model, slot_speed=None, torque_share=0.3, min_speed
                   max_heading=float(max_heading),
                   max_turn_rate=max_speed_ratio * speed / model.half_axle,
                   max_torque=torque_share * model.torque_limit,
-                  clearance=2.0 * model.body_radius + clearance_margin)
+                  clearance=2.0 * model.body_radius + clearance_margin,
+                  min_clearance=2.0 * model.body_radius + min_clearance_margin)
 
 
 @ops.elementwise
@@ -309,6 +311,56 @@ def _separation(refs, c0):
     return np.minimum.reduce(dist)
 
 
+SEGMENT = (0.0, 0.25, 0.5, 0.75, 1.0)  # points from the axle midpoint to the reference point
+DELAYS = np.array([0.0, 0.125, 0.25, 0.375, 0.5, 0.75, 1.0])  # fractions of the longest move
+
+
+def _segment_points(refs, c0):
+    """``(5, G, ..., N, 2)``: each robot's points on the segment from its axle midpoint
+    (``c0``) to its reference point, at :data:`SEGMENT` of the way."""
+    ahead = refs.pose[..., :2] - c0
+    return np.stack([c0 + f * ahead for f in SEGMENT])
+
+
+def stagger(start, target, windows, move, base, d, clearance, turn=None, samples=97):
+    """Prioritised planning in time (Erdmann and Lozano-Perez 1987; velocity tuning as in
+    Kant and Zucker 1986): the moves of durations ``move (N,)`` keep their paths and profiles,
+    and each robot, the longest move first, starts after the least delay of :data:`DELAYS`
+    (fractions of the longest move) at which its segment points keep ``clearance`` from those
+    of every robot placed before it (and of the robots that stay), else after the delay that
+    keeps them farthest apart.  One environment: ``start, target (N, 2)``, ``windows (N, 2,
+    2)``, ``base (N, 2)``, ``turn`` a number or None.  Returns each robot's delay ``(N,)``."""
+    n = len(move)
+    longest = move.max()
+    delay = np.zeros(n)
+    if longest <= 0.0 or n < 2:
+        return delay
+    candidates = DELAYS * longest  # (K,)
+    t = np.linspace(0.0, longest + candidates[-1], samples)  # one time grid for every timing
+    frac = np.clip((t[:, None, None] - candidates[None, :, None])
+                   / np.maximum(move, 1e-9)[None, None], 0.0, 1.0)  # (G, K, N)
+    frac = np.where(move > 0.0, frac, 1.0)
+    refs, c0, _ = reference_profile(start, target, windows, move, base, d, frac, turn)
+    points = _segment_points(refs, c0)  # (5, G, K, N, 2)
+    order = np.argsort(-move, kind="stable")
+    chosen = np.full(n, -1)
+    chosen[move <= 0.0] = 0  # robots that stay are placed from the start
+    for i in order:
+        if move[i] <= 0.0:
+            continue
+        placed = np.flatnonzero(chosen >= 0)
+        if len(placed) == 0:
+            chosen[i] = 0
+            continue
+        mine = points[:, :, :, i]  # (5, G, K, 2)
+        theirs = points[:, :, chosen[placed], placed]  # (5, G, M, 2)
+        gap = np.sqrt(((mine[:, :, :, None] - theirs[:, :, None]) ** 2).sum(-1))
+        least = gap.min((0, 1, 3))  # (K,)
+        clear = np.flatnonzero(least >= clearance)
+        chosen[i] = clear[0] if len(clear) else int(np.argmax(least))
+    return candidates[chosen]
+
+
 class Plan(NamedTuple):
     """Planned transitions of ``E`` environments: each robot's ``duration (E, N)`` [s] (0: it
     stays) and ``windows (E, N, 2, 2)``, the least planned ``separation (E,)`` [m] and the
@@ -352,18 +404,31 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
         lo = np.where(search & ~ok, mid, lo)
     own = np.where(moves, DURATIONS[hi], 0.0)
     synced = np.where(moves, own.max(-1, keepdims=True), 0.0)
-    duration = np.concatenate([own, synced])  # (2P, E, N)
-    windows = np.concatenate([windows, windows])
-    total = duration.max(-1)  # (2P, E)
+    # each pattern with the robots' starts staggered (prioritised planning in time)
+    clearance = float(np.min(bounds.clearance))
+    delay = np.zeros((P, E, N))
+    for p in range(P):
+        for e in range(E):
+            delay[p, e] = stagger(start[e], target[e], windows[p, e], own[p, e], base[e], d,
+                                  clearance, None if turn is None else turn[e])
+    staggered = np.where(moves, own + delay, 0.0)
+    lag = np.where(moves, delay / np.maximum(staggered, 1e-12), 0.0)[..., None, None]
+    scale = np.where(moves, own / np.maximum(staggered, 1e-12), 1.0)[..., None, None]
+    duration = np.concatenate([own, synced, staggered])  # (3P, E, N)
+    windows = np.concatenate([windows, windows, lag + scale * windows])
+    total = duration.max(-1)  # (3P, E)
     # every robot on one time grid over the longest duration
     t = GRID[:, None, None, None] * total[..., None]
     frac = np.where(duration > 0.0, t / np.maximum(duration, 1e-9), 1.0)
     refs, c0, _ = reference_profile(start, target, windows, duration, base, d,
                                     np.minimum(frac, 1.0), turn)
-    separation = _separation(refs, c0)  # (2P, E)
+    separation = _separation(refs, c0)  # (3P, E)
     clear = separation >= bounds.clearance
-    # clear plans by total duration; otherwise by separation (then duration)
-    score = np.where(clear, total, 1e6 - separation * 1e3 + total * 1e-3)
+    near = separation >= bounds.min_clearance
+    # clear plans by total duration; then the plans that keep min_clearance, by duration;
+    # otherwise by separation (then duration)
+    score = np.where(clear, total, np.where(near, 1e4 + total,
+                                            1e6 - separation * 1e3 + total * 1e-3))
     best = np.argmin(score, 0)
     e = np.arange(E)
     return Plan(duration[best, e], windows[best, e], separation[best, e], best)
