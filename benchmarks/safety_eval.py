@@ -123,6 +123,7 @@ def run_case(scenario, seeds, backend=None):
     h_min = np.full(B, np.inf)
     braked = np.zeros(B, int)
     events = []
+    planned = {}
     cruise = np.sqrt((scenario.make_path()(0.0)[1] ** 2).sum())
     t0 = time.perf_counter()
     for k in range(T):
@@ -130,7 +131,10 @@ def run_case(scenario, seeds, backend=None):
         if sim.last_filter is not None:
             h_min = np.minimum(h_min, sim.last_filter.h_min)
             braked += sim.last_filter.infeasible.sum(-1)
-        events += sim.step(torque)
+        new_events = sim.step(torque)
+        for e in new_events:  # the planned transition's length (0: exchange, blend)
+            planned[(e["env"], e["step"])] = float(sim.reform_duration[e["env"]].max())
+        events += new_events
         snap = sim.snapshot()
         m = sim.measurements(snap)
         collided |= m["collision"]
@@ -176,6 +180,7 @@ def run_case(scenario, seeds, backend=None):
                 max_ref_angle_deg=float(np.degrees(ref_angle[rows, b].max())),
                 loop=bool(ref_angle[rows, b].max() >= np.pi / 2),
                 settle_s=settle(form_err), arrive_s=settle(arrive_err),
+                plan_s=round(planned[(b, e["step"])], 3),
                 window_s=round(window, 3)))
     episodes = dict(collided=collided.tolist(), min_body_gap=min_gap.tolist(),
                     min_separation=min_sep.tolist(), barrier_min=h_min.tolist(),
@@ -211,6 +216,11 @@ def summary(result):
         arrive_max_s=None if None in arrive or not arrive else max(arrive),
         arrive_median_s=float(np.median([a for a in arrive if a is not None]))
         if any(a is not None for a in arrive) else None,
+        plan_max_s=worst("plan_s"),
+        plan_median_s=float(np.median([s["plan_s"] for s in sw])) if sw else None,
+        targets_met=bool(sw) and worst("old_leader_min_speed", min) >= 0.0
+        and worst("max_swing_deg") <= 45.0 and worst("peak_ref_speed_ratio") <= 2.0
+        and not any(s["loop"] for s in sw),
         restarts=result["restarts"], seconds=result["seconds"])
 
 
@@ -321,20 +331,24 @@ def write_table(results, path: Path):
     """``table.md``: the per-case summaries, the random-action runs and the cost."""
     lines = ["| case | collisions | closest bodies gap [m] | least barrier h | fallback "
              "robot-steps | old leader's least v [m/s] | old leader's swing [deg] | largest "
-             "swing [deg] | peak v_r / cruise | loops | settled (current refs) [s] | at final "
-             "slots, median / max [s] | restarts |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "swing [deg] | peak v_r / cruise | loops | per-switch targets | settled (current "
+             "refs) [s] | at final slots, median / max [s] | planned transition, median / max "
+             "[s] | switches during a transition |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, case in results.get("cases", {}).items():
         m = case["summary"]
         settle = (f"{_fmt(m['settle_max_s'])}" if m["unsettled"] == 0
                   else f"{m['unsettled']} of {m['switches']} unsettled")
         arrive = f"{_fmt(m['arrive_median_s'])} / {_fmt(m['arrive_max_s'])}"
+        plan = (f"{_fmt(m.get('plan_median_s'))} / {_fmt(m.get('plan_max_s'))}"
+                if m.get("plan_max_s") else "-")
         lines.append(
             f"| {name} | {m['collisions']} / {m['episodes']} | {_fmt(m['min_body_gap'])} | "
             f"{_fmt(m['barrier_min'])} | {m['braked_robot_steps']} | "
             f"{_fmt(m['old_leader_min_speed'])} | {_fmt(m['old_leader_swing_deg'], 1)} | "
             f"{_fmt(m['max_swing_deg'], 1)} | {_fmt(m['peak_ref_speed_ratio'])} | "
-            f"{m['loops']} / {m['switches']} | {settle} | {arrive} | {m['restarts']} |")
+            f"{m['loops']} / {m['switches']} | {'met' if m.get('targets_met') else 'missed'} | "
+            f"{settle} | {arrive} | {plan} | {m['restarts']} |")
     if "random_actions" in results:
         lines += ["", "| scenario (uniform random actions, SafetyFilterWrapper) | episodes with a "
                   "collision | episodes with a fallback | fallback robot-steps | robot-steps "

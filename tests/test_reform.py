@@ -164,3 +164,134 @@ def test_exchange_still_gives_the_fig5_numbers():
     first = slice(steps[0], steps[1])
     assert v_old[first, 0].min() == pytest.approx(-0.364, abs=0.002)  # red reverses
     assert swing[first, 0].max() == pytest.approx(110.9, abs=0.2)
+
+
+def test_move_time_bound_is_the_least_duration_of_the_mean_velocity():
+    """The closed form against a brute-force search: the least T on a 1 ms grid whose mean
+    velocity (V + dx/T, dy/T) keeps the heading cone, the speed bound and v_min."""
+    rng = np.random.default_rng(3)
+    heading = reform.MAX_HEADING
+    for _ in range(30):
+        dx, dy = rng.uniform(-5, 5, 2)
+        V = rng.uniform(0.2, 1.0)
+        T = np.arange(1e-3, 200.0, 1e-3)
+        ux, uy = V + dx / T, dy / T
+        ok = ((np.abs(uy) <= np.tan(heading) * ux) & (ux * ux + uy * uy <= (1.8 * V) ** 2)
+              & (ux >= 0.2 * V))
+        bound = reform.move_time_bound(np.array([dx, dy]), V, 0.2 * V, 1.8 * V, heading)
+        assert T[ok][0] == pytest.approx(bound, abs=2e-3)
+    # the paper's old leader: back 1.5 m and out 2 m at 0.5 m/s within 45 degrees: 7.0 s
+    assert reform.move_time_bound(np.array([-1.5, 2.0]), 0.5, 0.0, 1.0,
+                                  np.radians(45.0)) == pytest.approx(7.0)
+
+
+def test_assign_slots_keeps_the_leader_and_minimises_the_squared_times():
+    import itertools
+
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        n = int(rng.integers(2, 6))
+        cost = rng.uniform(0.0, 10.0, (n, n))
+        leader, slot = int(rng.integers(n)), int(rng.integers(n))
+        got = reform.assign_slots(cost, leader, slot)
+        assert got[leader] == slot and sorted(got.tolist()) == list(range(n))
+        best = min((p for p in itertools.permutations(range(n)) if p[leader] == slot),
+                   key=lambda p: sum(cost[i, p[i]] ** 2 for i in range(n)))
+        assert sum(cost[i, got[i]] ** 2 for i in range(n)) == pytest.approx(
+            sum(cost[i, best[i]] ** 2 for i in range(n)))
+
+
+def test_planned_axis_compiles_to_the_same_bits():
+    """planned_axis is an ops.elementwise formula: a numba loop over it gives numpy's bits."""
+    numba = pytest.importorskip("numba")
+
+    @numba.njit
+    def loop(start, target, elapsed, duration, begin, end):
+        out = np.empty((4,) + start.shape)
+        for k in range(start.size):
+            o = reform.planned_axis(start.flat[k], target.flat[k], elapsed.flat[k],
+                                    duration.flat[k], begin.flat[k], end.flat[k])
+            for q in range(4):
+                out[q].flat[k] = o[q]
+        return out
+
+    rng = np.random.default_rng(9)
+    n = 4000
+    duration = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(1.0, 30.0, n))
+    begin = rng.uniform(0.0, 0.6, n)
+    args = (rng.uniform(-5, 5, n), rng.uniform(-5, 5, n), rng.uniform(-2.0, 35.0, n), duration,
+            begin, begin + rng.uniform(0.0, 0.4, n))
+    want = np.array(reform.planned_axis(*args))
+    assert np.array_equal(loop(*args), want)
+    assert np.isfinite(want).all()
+
+
+def _drive(sim, rng, steps, switches):
+    """Step ``sim`` (robots held, offsets depend only on the plans) and force a switch into a
+    random other zone at each of the steps in ``switches``; returns per-step offsets with their
+    three rates, the reference rates and headings, and the switch steps."""
+    offsets, refs, events = [], [], []
+    zones_count = len(sim.scenario.zones)
+    for k in range(steps):
+        if k in switches:
+            zone = (sim.active_zone[0] + int(rng.integers(1, zones_count))) % zones_count
+            events += sim._switch(np.array([0]), np.array([zone]))
+        o = sim.slot_offsets()
+        now = reform.planned_offsets(sim.offset_start, sim.offset_target,
+                                     sim.time - sim.switch_time, sim.reform_duration,
+                                     sim.reform_windows)[1]
+        start, target, prior, windows, switched = sim.prior_plan
+        before = reform.planned_offsets(start, target, sim.time - switched, prior, windows)[1]
+        assert not (np.abs(now).max() > 0 and np.abs(before).max() > 0)  # one plan moves
+        rates = [np.zeros_like(o[0]) if r is None else r for r in o[1:]]
+        offsets.append(np.stack([o[0], *rates])[:, 0])
+        r = sim.reference_state()
+        refs.append(np.concatenate([r.rates[0], r.pose[0, :, 2:]], -1))
+        sim.time += sim.dt
+        sim.steps += 1
+    return np.array(offsets), np.array(refs), events
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_planned_offsets_stay_c3_and_in_bounds_when_switches_come_mid_transition(seed):
+    """Random switches on the paper's straight path with reform = "planned", the second and
+    third arriving while a transition is under way: the offsets and their first two rates move
+    by at most (next rate) x dt per step, so position, velocity and acceleration of every
+    reference are continuous, also at the switches; the plans never overlap (at most one
+    moving at any time); the references keep v_r in [0.2, 1.8] x cruise and the heading within
+    42 degrees (the planner's bounds, inside the targets >= 0, <= 2x, 45 degrees)."""
+    rng = np.random.default_rng(100 + seed)
+    sim = Simulation(load_scenario("paper", control={"reform": "planned"}), 1, "numpy")
+    sim.reset(seeds=[seed])
+    dt = sim.dt
+    first = int(rng.integers(20, 60))
+    second = first + int(rng.integers(40, 120))  # 2-6 s in: the first plan still moves
+    third = second + int(rng.integers(10, 60))
+    o, r, events = _drive(sim, rng, third + 700, {first, second, third})
+    assert len(events) == 3 and sim.reform_restarts >= 2  # two came mid-transition
+    for q in range(3):  # offsets, velocity, acceleration: steps bounded by the next rate
+        step = np.abs(np.diff(o[:, q], axis=0))
+        bound = np.maximum(np.abs(o[1:, q + 1]), np.abs(o[:-1, q + 1])) * dt
+        assert (step <= 1.05 * bound + 1e-9).all(), q
+    assert np.abs(o[-1, 1:]).max() == 0.0  # every plan done: at rest on the final slots
+    assert np.array_equal(o[-1, 0], sim.offset_target[0])
+    v, heading = r[..., 0], np.degrees(np.abs(r[..., 4]))
+    assert v.min() >= 0.2 * 0.5 - 1e-9 and v.max() <= 1.8 * 0.5 + 1e-9
+    assert heading.max() <= 42.0 + 0.1
+
+
+def test_six_robots_dealt_at_random_keep_the_per_switch_targets():
+    """six_robots, planned + cbf, robots dealt to random start slots (benchmarks.safety_eval's
+    protocol, development seeds): after every switch the old leader never reverses, no robot
+    swings beyond 45 degrees of the formation's direction, no reference exceeds twice the
+    cruise speed or loops, and no bodies touch."""
+    from benchmarks import safety_eval
+
+    scenario = safety_eval.scenario_of("six_robots", "planned", "cbf", "specialist")
+    result = safety_eval.run_case(scenario, np.array([20000, 20001]))
+    m = safety_eval.summary(result)
+    assert m["switches"] == 8 and m["collisions"] == 0 and m["targets_met"]
+    assert m["old_leader_min_speed"] >= 0.25  # 0.306 m/s
+    assert m["max_swing_deg"] <= 42.5  # 41.9: the plan's 42-degree bound, tracked
+    assert m["peak_ref_speed_ratio"] <= 1.81 and m["loops"] == 0
+    assert m["min_body_gap"] >= 0.35 and m["barrier_min"] >= 1.0  # the filter need not act
