@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 import formation_env
-from formation_env import formation, robot
+from formation_env import formation, reform, robot
 from formation_env.sim import Simulation
 
 SETTLE = 0.05  # m
@@ -104,6 +104,29 @@ def formation_direction(sim):
     return heading + np.arctan2(w * offsets[..., 0], speed - w * offsets[..., 1])
 
 
+def plan_figures(sim, b):
+    """At a switch of env ``b``: the planned transition's end ``plan_s`` [s after the switch]
+    (0 for exchange and blend), the time it waits for a transition under way ``wait_s``
+    (:meth:`Simulation._interrupt_plans`), and ``bound_s``, the least duration of its slowest
+    move under the planner's velocity bounds (:func:`formation_env.reform.move_time_bound`,
+    ramps aside): how far from as fast as the bounds allow the plan is."""
+    if sim.scenario.control.reform != "planned":
+        return dict(plan_s=0.0, wait_s=0.0, bound_s=0.0)
+    _, _, prior, _, switched = sim.prior_plan
+    wait = float(np.maximum(prior[b] - (sim.time[b] - switched[b]), 0.0).max())
+    frame = sim.path_frame([b])
+    speed = float(np.sqrt((frame.p[1] ** 2).sum()))
+    turn = 0.0 if frame.w is None else float(frame.w[0])
+    start, target = sim._plan_origin()[b], sim.offset_target[b]
+    slot_speed = np.maximum(speed - turn * np.maximum(start[:, 1], target[:, 1]) * np.sign(
+        turn), 1e-3) if turn else np.full(len(start), speed)
+    bounds = reform.bounds_from_model(speed, sim.scenario.model, slot_speed)
+    bound = reform.move_time_bound(target - start, slot_speed, bounds.v_min[0],
+                                   bounds.v_max[0], bounds.max_heading)
+    return dict(plan_s=round(float(sim.reform_duration[b].max()), 3), wait_s=round(wait, 3),
+                bound_s=round(float(bound.max()), 3))
+
+
 def run_case(scenario, seeds, backend=None):
     """One batched episode per seed under the reference controller; the per-switch and
     per-episode figures (module docstring)."""
@@ -133,7 +156,7 @@ def run_case(scenario, seeds, backend=None):
             braked += sim.last_filter.infeasible.sum(-1)
         new_events = sim.step(torque)
         for e in new_events:  # the planned transition's length (0: exchange, blend)
-            planned[(e["env"], e["step"])] = float(sim.reform_duration[e["env"]].max())
+            planned[(e["env"], e["step"])] = plan_figures(sim, e["env"])
         events += new_events
         snap = sim.snapshot()
         m = sim.measurements(snap)
@@ -180,7 +203,7 @@ def run_case(scenario, seeds, backend=None):
                 max_ref_angle_deg=float(np.degrees(ref_angle[rows, b].max())),
                 loop=bool(ref_angle[rows, b].max() >= np.pi / 2),
                 settle_s=settle(form_err), arrive_s=settle(arrive_err),
-                plan_s=round(planned[(b, e["step"])], 3),
+                **planned[(b, e["step"])],
                 window_s=round(window, 3)))
     episodes = dict(collided=collided.tolist(), min_body_gap=min_gap.tolist(),
                     min_separation=min_sep.tolist(), barrier_min=h_min.tolist(),
@@ -217,6 +240,8 @@ def summary(result):
         arrive_median_s=float(np.median([a for a in arrive if a is not None]))
         if any(a is not None for a in arrive) else None,
         plan_max_s=worst("plan_s"),
+        wait_max_s=worst("wait_s"),
+        bound_median_s=float(np.median([s["bound_s"] for s in sw])) if sw else None,
         plan_median_s=float(np.median([s["plan_s"] for s in sw])) if sw else None,
         targets_met=bool(sw) and worst("old_leader_min_speed", min) >= 0.0
         and worst("max_swing_deg") <= 45.0 and worst("peak_ref_speed_ratio") <= 2.0
@@ -333,8 +358,9 @@ def write_table(results, path: Path):
              "robot-steps | old leader's least v [m/s] | old leader's swing [deg] | largest "
              "swing [deg] | peak v_r / cruise | loops | per-switch targets | settled (current "
              "refs) [s] | at final slots, median / max [s] | planned transition, median / max "
-             "[s] | switches during a transition |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "[s] | its slowest move's bound, median [s] | switches during a transition, longest "
+             "wait [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, case in results.get("cases", {}).items():
         m = case["summary"]
         settle = (f"{_fmt(m['settle_max_s'])}" if m["unsettled"] == 0
@@ -342,13 +368,15 @@ def write_table(results, path: Path):
         arrive = f"{_fmt(m['arrive_median_s'])} / {_fmt(m['arrive_max_s'])}"
         plan = (f"{_fmt(m.get('plan_median_s'))} / {_fmt(m.get('plan_max_s'))}"
                 if m.get("plan_max_s") else "-")
+        bound = _fmt(m.get("bound_median_s")) if m.get("plan_max_s") else "-"
+        wait = _fmt(m.get("wait_max_s")) if m.get("plan_max_s") else "-"
         lines.append(
             f"| {name} | {m['collisions']} / {m['episodes']} | {_fmt(m['min_body_gap'])} | "
             f"{_fmt(m['barrier_min'])} | {m['braked_robot_steps']} | "
             f"{_fmt(m['old_leader_min_speed'])} | {_fmt(m['old_leader_swing_deg'], 1)} | "
             f"{_fmt(m['max_swing_deg'], 1)} | {_fmt(m['peak_ref_speed_ratio'])} | "
             f"{m['loops']} / {m['switches']} | {'met' if m.get('targets_met') else 'missed'} | "
-            f"{settle} | {arrive} | {plan} | {m['restarts']} |")
+            f"{settle} | {arrive} | {plan} | {bound} | {m['restarts']}, {wait} |")
     if "random_actions" in results:
         lines += ["", "| scenario (uniform random actions, SafetyFilterWrapper) | episodes with a "
                   "collision | episodes with a fallback | fallback robot-steps | robot-steps "
@@ -383,10 +411,10 @@ def main(argv=None):
         return None
     seeds = np.arange(args.seed0, args.seed0 + args.episodes)
     results = {"cases": {}, "seeds": [int(seeds[0]), int(seeds[-1])]}
-    for name, (scen, reform, safety, rule) in CASES.items():
+    for name, (scen, variant, safety, rule) in CASES.items():
         if args.only and args.only not in name:
             continue
-        res = run_case(scenario_of(scen, reform, safety, rule), seeds)
+        res = run_case(scenario_of(scen, variant, safety, rule), seeds)
         results["cases"][name] = dict(summary=summary(res), **res)
         print(name, json.dumps(results["cases"][name]["summary"]), flush=True)
     if not args.skip_random:

@@ -83,7 +83,7 @@ class Bounds(NamedTuple):
     min_clearance: float = 0.0  # m, the least accepted when no plan keeps ``clearance``
 
 
-MAX_HEADING = np.radians(42.0)  # rad, the plans' heading limit against the formation's
+MAX_HEADING = np.radians(40.0)  # rad, the plans' heading limit against the formation's
 
 
 def bounds_from_model(speed, model, slot_speed=None, torque_share=0.3, min_speed_ratio=0.2,
@@ -255,11 +255,29 @@ def assign_slots(cost, leader, leader_slot):
     return out
 
 
-def _pattern_windows(start, target):
-    """Windows ``(P, E, N, 2, 2)`` of every candidate pattern for plans ``(E, N, 2)``."""
+BALANCED = ("longitudinal_then_lateral", "lateral_then_longitudinal")  # after PATTERNS
+
+
+def _pattern_windows(start, target, speed=None, bounds=None):
+    """Windows ``(P, E, N, 2, 2)`` of every candidate pattern for plans ``(E, N, 2)``: those of
+    :data:`PATTERNS`, then (given the slots' ``speed (E, N)`` and the ``bounds``) the two of
+    :data:`BALANCED`: one axis after the other, each robot's split in proportion to the least
+    time of each axis's move alone (:func:`move_time_bound`), so neither half waits."""
     back = (target[..., 0] - start[..., 0]) < 0.0  # (E, N)
-    return np.where(back[None, ..., None, None], _PATTERN_WINDOWS[:, None, None, 0],
-                    _PATTERN_WINDOWS[:, None, None, 1])
+    fixed = np.where(back[None, ..., None, None], _PATTERN_WINDOWS[:, None, None, 0],
+                     _PATTERN_WINDOWS[:, None, None, 1])
+    if speed is None:
+        return fixed
+    gap = target - start
+    along, across = gap * [1.0, 0.0], gap * [0.0, 1.0]
+    tx, ty = (move_time_bound(g, speed, bounds.v_min, bounds.v_max, bounds.max_heading)
+              for g in (along, across))
+    f = np.where(tx + ty > 0.0, tx / np.maximum(tx + ty, 1e-12), 0.5)
+    f = np.clip(f, 0.1, 0.9)
+    zero, one = np.zeros_like(f), np.ones_like(f)
+    x_first = np.stack([np.stack([zero, f], -1), np.stack([f, one], -1)], -2)
+    y_first = np.stack([np.stack([1.0 - f, one], -1), np.stack([zero, 1.0 - f], -1)], -2)
+    return np.concatenate([fixed, x_first[None], y_first[None]])
 
 
 def reference_profile(start, target, windows, T, base, d, tau, turn=None):
@@ -374,7 +392,7 @@ class Plan(NamedTuple):
 
 
 GRID = np.linspace(0.0, 1.0, 97)
-DURATIONS = 0.5 * 1.06 ** np.arange(90)  # s, candidate durations: 0.5 .. about 95
+DURATIONS = 0.5 * 1.03 ** np.arange(180)  # s, candidate durations: 0.5 .. about 100
 
 
 def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
@@ -386,7 +404,8 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     duration 0 and impose no bound."""
     start, target = np.asarray(start, float), np.asarray(target, float)
     E, N = start.shape[:2]
-    windows = _pattern_windows(start, target)  # (P, E, N, 2, 2)
+    speed = np.sqrt((base ** 2).sum(-1))  # (E, N)
+    windows = _pattern_windows(start, target, speed, bounds)  # (P, E, N, 2, 2)
     P = len(windows)
     moves = np.abs(target - start).max(-1) > 0.0  # (E, N)
     # each robot's shortest feasible duration: bisection on the duration grid (every bound is
