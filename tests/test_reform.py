@@ -85,8 +85,9 @@ def test_planned_references_keep_the_model_bounds_over_random_switches():
 
 
 def test_paper_planned_switches_keep_clear_and_reference_continuous():
-    """The paper scenario with reform = "planned": the plan is the longitudinal-first one,
-    12.3 s, planned separation 1.5 m (the wedge's row spacing), and the simulated references
+    """The paper scenario with reform = "planned": the plan is the longitudinal-first one
+    with each robot's axes split by their time bounds, 11.5 s, planned separation 1.5 m (the
+    wedge's row spacing), and the simulated references
     are continuous through both switches."""
     sim = Simulation(load_scenario("paper", control={"reform": "planned"}), 1, "numpy")
     sim.reset(seeds=[0])
@@ -97,7 +98,7 @@ def test_paper_planned_switches_keep_clear_and_reference_continuous():
         poses.append(refs.pose[0].copy())
         rates.append(refs.rates[0].copy())
         if events and len(poses) == events[-1]["step"] and len(events) == 1:
-            assert np.round(sim.reform_duration[0], 2).tolist() == [12.33, 12.33, 0.0]
+            assert np.round(sim.reform_duration[0], 2).tolist() == [11.47, 11.47, 0.0]
     poses, rates = np.array(poses), np.array(rates)
     assert [round(e["time"], 2) for e in events] == [12.05, 28.05]
     step = np.sqrt((np.diff(poses[..., :2], axis=0) ** 2).sum(-1)).max()
@@ -107,7 +108,7 @@ def test_paper_planned_switches_keep_clear_and_reference_continuous():
         jump = np.abs(np.diff(rates[..., k], axis=0)).max()
         assert jump <= 1.05 * np.abs(rates[..., k + 2]).max() * sim.dt
     assert rates[..., 0].min() >= 0.1 - 1e-9 and rates[..., 0].max() <= 0.9 + 1e-9
-    assert np.degrees(np.abs(poses[..., 2]).max()) < 42.5
+    assert np.degrees(np.abs(poses[..., 2]).max()) < 40.5
 
 
 def test_reform_keys_are_validated_and_reform_time_alone_means_blend():
@@ -259,7 +260,7 @@ def test_planned_offsets_stay_c3_and_in_bounds_when_switches_come_mid_transition
     by at most (next rate) x dt per step, so position, velocity and acceleration of every
     reference are continuous, also at the switches; the plans never overlap (at most one
     moving at any time); the references keep v_r in [0.2, 1.8] x cruise and the heading within
-    42 degrees (the planner's bounds, inside the targets >= 0, <= 2x, 45 degrees)."""
+    40 degrees (the planner's bounds, inside the targets >= 0, <= 2x, 45 degrees)."""
     rng = np.random.default_rng(100 + seed)
     sim = Simulation(load_scenario("paper", control={"reform": "planned"}), 1, "numpy")
     sim.reset(seeds=[seed])
@@ -277,7 +278,7 @@ def test_planned_offsets_stay_c3_and_in_bounds_when_switches_come_mid_transition
     assert np.array_equal(o[-1, 0], sim.offset_target[0])
     v, heading = r[..., 0], np.degrees(np.abs(r[..., 4]))
     assert v.min() >= 0.2 * 0.5 - 1e-9 and v.max() <= 1.8 * 0.5 + 1e-9
-    assert heading.max() <= 42.0 + 0.1
+    assert heading.max() <= 40.0 + 0.1
 
 
 def test_six_robots_dealt_at_random_keep_the_per_switch_targets():
@@ -291,7 +292,7 @@ def test_six_robots_dealt_at_random_keep_the_per_switch_targets():
     result = safety_eval.run_case(scenario, np.array([20000, 20001]))
     m = safety_eval.summary(result)
     assert m["switches"] == 8 and m["collisions"] == 0 and m["targets_met"]
-    assert m["old_leader_min_speed"] >= 0.25  # 0.306 m/s
-    assert m["max_swing_deg"] <= 42.5  # 41.9: the plan's 42-degree bound, tracked
+    assert m["old_leader_min_speed"] >= 0.12  # 0.144 m/s
+    assert m["max_swing_deg"] <= 41.0  # 40.5: the plan's 40-degree bound, tracked
     assert m["peak_ref_speed_ratio"] <= 1.81 and m["loops"] == 0
-    assert m["min_body_gap"] >= 0.35 and m["barrier_min"] >= 1.0  # the filter need not act
+    assert m["min_body_gap"] >= 0.35 and m["barrier_min"] >= 0.85  # 0.91: the filter need not act
