@@ -56,11 +56,15 @@ def crowded_scenario(n: int, shape: str = "wedge", spacing: float = 1.65):
         path=dict(type="line", start=[0.0, 0.0], heading=0.0, speed=0.5, length=60.0))
 
 
-def scenario_of(name, reform, safety, leader_rule=None):
+def scenario_of(name, reform, safety, leader_rule=None, slot_assignment=None):
     control = {"reform": reform, "safety": safety, "reform_time": 3.0 if reform == "blend"
                else 0.0}
     if leader_rule is not None:
         control["leader_rule"] = leader_rule
+    if slot_assignment is None and reform == "planned":  # the planner deals the followers'
+        slot_assignment = "min_travel"  # slots by their move times (docs/safety.md)
+    if slot_assignment is not None:
+        control["slot_assignment"] = slot_assignment
     if name.startswith("crowded"):
         _, n = name.split("_")
         return formation_env.load_scenario(crowded_scenario(int(n)), control=control)
@@ -249,7 +253,7 @@ def summary(result):
         restarts=result["restarts"], seconds=result["seconds"])
 
 
-CASES = {  # name: (scenario, reform, safety, leader rule)
+CASES = {  # name: (scenario, reform, safety, leader rule[, slot assignment])
     "paper/exchange/potential": ("paper", "exchange", "potential", None),
     "paper/blend/potential": ("paper", "blend", "potential", None),
     "paper/planned/potential": ("paper", "planned", "potential", None),
@@ -267,6 +271,8 @@ CASES = {  # name: (scenario, reform, safety, leader rule)
                                                       "nearest_capable"),
     "six_robots/nearest_capable/planned/cbf": ("six_robots", "planned", "cbf",
                                                "nearest_capable"),
+    "six_robots/specialist/planned/cbf, exchange slots": ("six_robots", "planned", "cbf",
+                                                          "specialist", "exchange"),
     "six_robots/min_travel/planned/cbf": ("six_robots", "planned", "cbf", "min_travel"),
     "six_robots/min_reform_time/planned/cbf": ("six_robots", "planned", "cbf",
                                                "min_reform_time"),
@@ -411,10 +417,10 @@ def main(argv=None):
         return None
     seeds = np.arange(args.seed0, args.seed0 + args.episodes)
     results = {"cases": {}, "seeds": [int(seeds[0]), int(seeds[-1])]}
-    for name, (scen, variant, safety, rule) in CASES.items():
+    for name, case in CASES.items():
         if args.only and args.only not in name:
             continue
-        res = run_case(scenario_of(scen, variant, safety, rule), seeds)
+        res = run_case(scenario_of(*case), seeds)
         results["cases"][name] = dict(summary=summary(res), **res)
         print(name, json.dumps(results["cases"][name]["summary"]), flush=True)
     if not args.skip_random:

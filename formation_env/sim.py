@@ -404,9 +404,10 @@ class Simulation:
         """Plan the transitions of environments ``envs`` from ``offset_start`` to their new
         slots (:func:`formation_env.reform.plan`), once per distinct case.
 
-        The leader keeps the slot its rule gave it; the others are dealt the active shape's
-        other slots by the least sum of squared move times (:func:`reform.assign_slots` of
-        :func:`reform.move_time_bound`), which updates ``slots`` and ``offset_target``.  A
+        With ``slot_assignment = "min_travel"`` the leader keeps the slot its rule gave it and
+        the others are dealt the active shape's other slots by the least sum of squared move
+        times (:func:`reform.assign_slots` of :func:`reform.move_time_bound`), which updates
+        ``slots`` and ``offset_target``; with ``"exchange"`` the rule's slots stay.  A
         transition waits for a prior one still under way (:meth:`_interrupt_plans`): every
         robot's plan is delayed by its remaining time."""
         frame = self.path_frame(envs)
@@ -422,12 +423,13 @@ class Simulation:
         cost = reform.move_time_bound(shapes[:, None] - start[:, :, None], pair_speed,
                                       probe.v_min[..., None] * pair_speed / speed[:, None, None],
                                       probe.v_max[..., None], probe.max_heading)
-        leaders = self.leader[envs]
-        for e, b in enumerate(envs):
-            self.slots[b] = reform.assign_slots(cost[e], leaders[e],
-                                                self.slots[b, leaders[e]])
-        target = self.offset_target[envs] = np.take_along_axis(
-            shapes, self.slots[envs][..., None], 1)
+        if self.scenario.control.slot_assignment == "min_travel":  # the rule leaves freedom
+            leaders = self.leader[envs]
+            for e, b in enumerate(envs):
+                self.slots[b] = reform.assign_slots(cost[e], leaders[e],
+                                                    self.slots[b, leaders[e]])
+            self.offset_target[envs] = np.take_along_axis(shapes, self.slots[envs][..., None], 1)
+        target = self.offset_target[envs]
         slot_speed = np.maximum(np.minimum(at_start, np.take_along_axis(
             at_slot, self.slots[envs], 1)), 1e-3)  # (E, N): the slower of start and target
         base = np.zeros_like(start)
