@@ -1,35 +1,30 @@
 """Planned re-formation: each robot's slot offset moves from its old slot to its new one along a
 trajectory that a nonholonomic robot riding with the formation can follow, and no two robots
-come close while it does (``control.reform = "planned"``).
+come close while it does (``control.reform = "planned"``).  docs/safety.md has the method, its
+sources and the lower bounds; in short:
 
-Method (time-parameterised polynomial transitions in the formation frame, with staggered axes):
+* **Bounds** (:func:`bounds_from_model`): forward speed in ``[0.2, 1.8]`` x cruise, heading
+  within 40 degrees of the direction in which the formation carries the slot, turn rate and
+  feed-forward wheel torque from the model and the torque limit.
+* **Time bound of a move** (:func:`move_time_bound`): the allowed reference velocities form a
+  convex set, so a move's least duration is that of its mean velocity, in closed form.
+* **Assignment** (:func:`assign_slots`, under ``slot_assignment = "min_travel"``): the leader
+  keeps its slot, the others are dealt the rest by the least sum of squared time bounds (the
+  Hungarian method; CAPT's assignment, Turpin, Michael and Kumar, IJRR 2014, with times).
+* **Profile**: each axis of the offset follows a rest-to-rest smooth trapezoid of progress
+  (minimum-snap ramps, Mellinger and Kumar, ICRA 2011; a double-S profile, Biagiotti and
+  Melchiorri 2008) over its own window of the plan, so the offset is C3 and the reference
+  point is continuous in position, velocity and acceleration (eqs 23-26).
+* **Candidates**: the axis timings of :data:`PATTERNS` and :data:`BALANCED`, each robot
+  time-scaled to its shortest feasible duration (bisection on :data:`DURATIONS`), taken as
+  they are, synchronised, or staggered in time by prioritised planning (:func:`stagger`,
+  Erdmann and Lozano-Perez, Algorithmica 1987); the shortest that keeps ``clearance`` wins,
+  else the shortest that keeps ``min_clearance``, else the most separated.
 
-* Each robot's offset moves separately along the formation's x axis (longitudinal) and y axis
-  (lateral), each axis along the rest-to-rest *minimum-snap* polynomial
-  ``s(sigma) = 35 sigma^4 - 84 sigma^5 + 70 sigma^6 - 20 sigma^7`` over its own time window.
-  The septic is the polynomial of least integrated squared snap between rests (the basis of
-  Mellinger and Kumar, "Minimum snap trajectory generation and control for quadrotors",
-  ICRA 2011); its first three derivatives vanish at both ends, so the offset is C3 and the
-  reference point (whose acceleration needs the offset's third derivative, eqs 23-26) is
-  continuous in position, velocity and acceleration at the switch and at the end.
-* Which axis moves first is the *staggering* of the formation-reconfiguration literature
-  (lateral-first and longitudinal-first moves, as in the lane-change manoeuvres of vehicle
-  platoons, and sequenced moves as in prioritised planning, Erdmann and Lozano-Perez,
-  "On multiple moving objects", Algorithmica 1987): a handful of candidate timings
-  (:data:`PATTERNS`) is tried for all robots at once.
-* Each candidate is time-scaled: the smallest duration ``T`` (on a geometric grid) for which the
-  planned reference of every robot keeps, at every instant, its forward speed in
-  ``[v_min, v_max]``, its heading within ``max_heading`` of the formation's, its turn rate below
-  ``max_turn_rate`` and its feed-forward wheel torques (eq 19 applied to the reference's
-  ``dv_r/dt, dw_r/dt``) within ``torque_share * torque_limit`` (:func:`bounds_from_model`).
-* The candidate whose reference points and bodies stay at least ``clearance`` apart with the
-  shortest ``T`` wins; if none does, the one with the largest separation.
-
-The formation frame is taken as translating at the formation's speed (the path's curvature is
-ignored while planning, and bounded by lowering each slot's base speed by ``|w_path| |o_y|``).
-Pure batched functions; the simulation (``sim.py``) keeps the plan (``duration``, ``windows``)
-and evaluates :func:`planned_offsets` every step, which is what the numpy and numba backends
-both consume (``Simulation.slot_offsets``).
+Pure batched functions; the simulation (``sim.py``) keeps the plan (``duration``, ``windows``,
+and a prior plan it waits for) and evaluates :func:`planned_offsets` (the ``ops.elementwise``
+formula :func:`planned_axis`) every step, which both backends consume
+(``Simulation.slot_offsets``).
 """
 
 from __future__ import annotations
@@ -382,8 +377,10 @@ def stagger(start, target, windows, move, base, d, clearance, turn=None, samples
 class Plan(NamedTuple):
     """Planned transitions of ``E`` environments: each robot's ``duration (E, N)`` [s] (0: it
     stays) and ``windows (E, N, 2, 2)``, the least planned ``separation (E,)`` [m] and the
-    chosen candidate ``pattern (E,)``: an index into :data:`PATTERNS`, plus ``len(PATTERNS)``
-    where every robot takes the group's longest duration (synchronised) instead of its own."""
+    chosen candidate ``pattern (E,)``: ``k`` for the ``k``-th timing of :data:`PATTERNS` then
+    :data:`BALANCED` (``K`` of them) with each robot's own duration, ``K + k`` with every robot
+    synchronised to the group's longest, ``2 K + k`` with the starts staggered
+    (:func:`stagger`)."""
 
     duration: np.ndarray
     windows: np.ndarray
@@ -397,11 +394,12 @@ DURATIONS = 0.5 * 1.03 ** np.arange(180)  # s, candidate durations: 0.5 .. about
 
 def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     """Plan the transitions from offsets ``start`` to ``target`` ``(E, N, 2)`` for formations
-    whose slots move at ``base (E, N, 2)`` [m/s] in the formation frame (``(V, 0)`` on a
-    straight path): for each candidate of :data:`PATTERNS`, every robot's shortest feasible
-    duration, taken as it is or synchronised to the group's longest; then the candidate chosen
-    by clearance and total duration (module docstring).  Robots that do not move have
-    duration 0 and impose no bound."""
+    whose frame moves at ``base (E, N, 2)`` [m/s] (``(V, 0)``) and turns at ``turn (E,)``
+    [rad/s] (None: a straight path): for each timing of :data:`PATTERNS` and
+    :data:`BALANCED`, every robot's shortest feasible duration, taken as it is, synchronised
+    to the group's longest, or staggered (:func:`stagger`); then the candidate chosen by
+    clearance and total duration (module docstring).  Robots that do not move have duration 0
+    and impose no bound."""
     start, target = np.asarray(start, float), np.asarray(target, float)
     E, N = start.shape[:2]
     speed = np.sqrt((base ** 2).sum(-1))  # (E, N)
