@@ -399,7 +399,9 @@ class Control:
                              "exactly when `reform` is `blend`", default=0.0)
     reform: str = key(Text(REFORMS), "how the group re-forms at a switch: `exchange` the "
                       "paper's instant exchange of references, `blend` a blend over "
-                      "`reform_time`, `planned` planned transitions (docs/safety.md); default "
+                      "`reform_time`, `planned` planned transitions (docs/safety.md; under "
+                      "`slot_assignment = \"min_travel\"` they also re-deal the slots by "
+                      "move time); default "
                       "`blend` if `reform_time` > 0, else `exchange`", default="exchange",
                       auto=lambda v: "blend" if v["reform_time"] > 0 else "exchange",
                       implied=True)
