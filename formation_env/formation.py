@@ -212,19 +212,30 @@ def blended_offsets(start, target, elapsed, duration):
     """Slot offsets moving from ``start`` to ``target`` over ``duration`` seconds after a switch,
     with their first three time derivatives; ``duration = 0`` jumps at once (the paper): the
     offsets are then ``target`` itself (not a copy; read them, do not write), and the rates
-    ``None``: exactly zero, so :func:`slot_curve` can skip them."""
+    ``None``: exactly zero, so :func:`slot_curve` can skip them.  Per element:
+    :func:`blend_offset` of :func:`blend_profile`."""
     if (duration <= 0.0) if isinstance(duration, float) else np.all(duration <= 0.0):
         return target, None, None, None
+    s, r1, r2, r3 = (a[..., None, None] for a in blend_profile(elapsed, duration))
+    return blend_offset(start, target, s, r1, r2, r3)
+
+
+def blend_profile(elapsed, duration):
+    """The blend's progress ``s`` (:func:`smoothstep` of ``elapsed / duration``) and its time
+    derivatives ``s' / T, s'' / T^2, s''' / T^3`` per environment, as numpy computes them (its
+    power is not a product of factors): the compiled segment loop tabulates them from here."""
     safe = np.where(duration > 0.0, duration, 1.0)
     tau = np.where(duration > 0.0, elapsed / safe, 1.0)
     s, s1, s2, s3 = smoothstep(tau)
+    return s, s1 / safe, s2 / safe**2, s3 / safe**3
+
+
+@elementwise
+def blend_offset(start, target, s, r1, r2, r3):
+    """One offset of the blend from ``start`` to ``target`` and its three time derivatives at
+    the profile ``(s, r1, r2, r3)`` of :func:`blend_profile`."""
     gap = target - start
-
-    def sc(a):  # per-environment scalars against (..., N, 2)
-        return a[..., None, None]
-
-    return (start + sc(s) * gap, sc(s1 / safe) * gap, sc(s2 / safe**2) * gap,
-            sc(s3 / safe**3) * gap)
+    return start + s * gap, r1 * gap, r2 * gap, r3 * gap
 
 
 # --- References ----------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 
 from formation_env import control, formation
+from formation_env.ops import clip, elementwise, select
 
 REFORMS = ("exchange", "blend", "planned")
 LONGITUDINAL, LATERAL = 0, 1
@@ -112,11 +113,12 @@ def bounds_from_model(speed, model, slot_speed=None, torque_share=0.3, min_speed
                   clearance=2.0 * model.body_radius + clearance_margin)
 
 
+@elementwise
 def minimum_snap(sigma):
     """``s = 35 sigma^4 - 84 sigma^5 + 70 sigma^6 - 20 sigma^7`` on [0, 1] (rest to rest, the
     least integrated squared fourth derivative) and its first three derivatives in ``sigma``;
     ``s', s'', s'''`` are zero at both ends, so ``s`` is C3 across them."""
-    x = np.clip(sigma, 0.0, 1.0)
+    x = clip(sigma, 0.0, 1.0)
     y = 1.0 - x
     x2, x3 = x * x, x * x * x
     s = x2 * x2 * (35.0 - 84.0 * x + 70.0 * x2 - 20.0 * x3)
@@ -126,9 +128,10 @@ def minimum_snap(sigma):
     return s, s1, s2, s3
 
 
+@elementwise
 def minimum_snap_integral(x):
     """``int_0^x s`` of :func:`minimum_snap`: ``7 x^5 - 14 x^6 + 10 x^7 - 5/2 x^8``."""
-    x = np.clip(x, 0.0, 1.0)
+    x = clip(x, 0.0, 1.0)
     x2 = x * x
     return x2 * x2 * x * (7.0 - 14.0 * x + 10.0 * x2 - 2.5 * x2 * x)
 
@@ -136,6 +139,7 @@ def minimum_snap_integral(x):
 RAMP = 0.25  # fraction of a move spent speeding up (and as much slowing down)
 
 
+@elementwise
 def smooth_trapezoid(sigma, ramp=RAMP):
     """Rest-to-rest progress ``s(sigma)`` on [0, 1] whose rate is a smooth trapezoid: it rises
     along the minimum-snap curve over ``[0, ramp]``, holds ``1 / (1 - ramp)`` and falls back
@@ -144,19 +148,19 @@ def smooth_trapezoid(sigma, ramp=RAMP):
     derivatives in ``sigma``; all three vanish at both ends and ``s`` is C3.  Its peak rate is
     ``1 / (1 - ramp)`` (1.33 at the default), against 2.19 for :func:`minimum_snap` alone, so
     the same speed bound allows a move 1.6 times faster."""
-    x = np.clip(sigma, 0.0, 1.0)
+    x = clip(sigma, 0.0, 1.0)
     c = 1.0 / (1.0 - ramp)
     late = x > 0.5  # by symmetry s(x) = 1 - s(1 - x): evaluate the first half
-    y = np.where(late, 1.0 - x, x)
+    y = select(late, 1.0 - x, x)
     r = np.minimum(y / ramp, 1.0)
     ramping = y < ramp
     S, S1, S2, _ = minimum_snap(r)
-    s = c * np.where(ramping, ramp * minimum_snap_integral(r), 0.5 * ramp + (y - ramp))
-    s1 = c * np.where(ramping, S, 1.0)
-    s2 = c * np.where(ramping, S1 / ramp, 0.0)
-    s3 = c * np.where(ramping, S2 / (ramp * ramp), 0.0)
-    sign = np.where(late, -1.0, 1.0)
-    return np.where(late, 1.0 - s, s), s1, sign * s2, s3
+    s = c * select(ramping, ramp * minimum_snap_integral(r), 0.5 * ramp + (y - ramp))
+    s1 = c * select(ramping, S, 1.0)
+    s2 = c * select(ramping, S1 / ramp, 0.0)
+    s3 = c * select(ramping, S2 / (ramp * ramp), 0.0)
+    sign = select(late, -1.0, 1.0)
+    return select(late, 1.0 - s, s), s1, sign * s2, s3
 
 
 def axis_profile(tau, windows):
@@ -173,18 +177,35 @@ def planned_offsets(start, target, elapsed, duration, windows):
     """Slot offsets ``(..., N, 2)`` and their first three time derivatives, ``elapsed (...,)``
     seconds into plans of each robot's ``duration (..., N)`` from ``start`` to ``target``.
     After its plan (or with ``duration = 0``) a robot's offset is exactly its ``target`` and
-    its rates zero."""
+    its rates zero.  Per robot and axis: :func:`planned_axis`."""
     elapsed = np.asarray(elapsed)[..., None]
+    safe = np.where((elapsed < duration) & (duration > 0.0), duration, 1.0)
+    return planned_axis(elapsed[..., None], duration[..., None], duration_cubed(safe)[..., None],
+                        windows[..., 0], windows[..., 1], start, target)
+
+
+def duration_cubed(duration):
+    """``duration**3`` as numpy's power gives it (not ``d * d * d``): the compiled evaluation of
+    :func:`planned_axis` takes it from here, computed on arrays before its loop."""
+    return np.asarray(duration) ** 3
+
+
+@elementwise
+def planned_axis(elapsed, duration, cubed, begin, end, start, target):
+    """One robot's offset along one axis and its first three time derivatives, ``elapsed``
+    seconds into its plan of ``duration`` (``cubed``: :func:`duration_cubed` of it) from
+    ``start`` to ``target``, that axis moving over the window ``(begin, end)`` (fractions of
+    ``duration``) along :func:`smooth_trapezoid`; ``target`` and zero rates outside the plan."""
     moving = (elapsed < duration) & (duration > 0.0)
-    safe = np.where(moving, duration, 1.0)
-    T = safe[..., None]
-    tau = np.where(moving, elapsed / safe, 1.0)[..., None]
-    s, s1, s2, s3 = axis_profile(tau, windows)
+    safe = select(moving, duration, 1.0)
+    tau = select(moving, elapsed / safe, 1.0)
+    width = select(end > begin, end - begin, 1.0)  # unset windows (no plan): any width
+    s, s1, s2, s3 = smooth_trapezoid((tau - begin) / width, RAMP)
     gap = target - start
-    on = moving[..., None]
-    offsets = np.where(on, start + s * gap, target)
-    return (offsets, np.where(on, s1 * gap / T, 0.0), np.where(on, s2 * gap / T**2, 0.0),
-            np.where(on, s3 * gap / T**3, 0.0))
+    return (select(moving, start + s * gap, target),
+            select(moving, s1 / width * gap / safe, 0.0),
+            select(moving, s2 / (width * width) * gap / (safe * safe), 0.0),
+            select(moving, s3 / (width * width * width) * gap / cubed, 0.0))
 
 
 def _pattern_windows(start, target):

@@ -85,6 +85,13 @@ from gymnasium.utils import seeding
 from formation_env import checks, generate, spec, zones
 from formation_env.scenario import Scenario, load_scenario
 
+try:
+    from formation_env import segment_kernels
+except ModuleNotFoundError as exc:  # numba is optional (the ``fast`` extra)
+    if exc.name not in ("numba", "llvmlite"):
+        raise
+    segment_kernels = None
+
 RULES = zones.LEADER_RULES
 SEGMENT_KEYS = ("segment_steps", "segment_formation_error", "segment_final_formation_error",
                 "settle_time", "leader", "collision", "min_separation")
@@ -186,6 +193,9 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         self.policy = ReferencePolicy(self.sim, backend=self.sim.backend)
         self.max_cycles = scenario.max_steps if self._max_cycles is None else self._max_cycles
         self._sim_obs = None  # the simulation's observations (B, N, obs) for the controller
+        # the compiled segment loop (segment_kernels) where it applies, else the Python loop
+        self.compiled_segments = segment_kernels is not None and segment_kernels.supports(
+            self.sim, self.max_cycles)
 
     def _next_mission(self):
         """A family's next mission, for every environment (the spaces stay: the family fixes
@@ -259,7 +269,44 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
     def _drive(self, driving):
         """Run the reference controller in environments ``driving (B,)`` until each reaches its
         next zone entry or its episode's end (the others wait).  Returns the segments' rewards,
-        ``terminated``, ``truncated`` and statistics, all ``(B,)``."""
+        ``terminated``, ``truncated`` and statistics, all ``(B,)``: compiled
+        (:mod:`formation_env.segment_kernels`) where ``compiled_segments``, else by
+        :meth:`_drive_steps`, the same numbers."""
+        if not self.compiled_segments:
+            return self._drive_steps(driving)
+        sim, B = self.sim, self.num_envs
+        stats = (np.zeros(B), np.zeros(B), np.zeros(B, dtype=np.int64),
+                 np.zeros(B, dtype=np.int64), np.full(B, -1, dtype=np.int64), np.full(B, np.nan),
+                 np.full(B, np.inf), np.zeros(B, dtype=bool), np.zeros(B, dtype=bool),
+                 np.zeros(B, dtype=bool))
+        status, zone = np.zeros(B, dtype=np.int64), np.full(B, zones.NO_ZONE, dtype=np.int64)
+        no = np.zeros(B, dtype=bool)
+        segment_kernels.drive(self, driving, no, stats, status, zone)
+        entered = np.flatnonzero(status == segment_kernels.ENTERED)
+        if len(entered):  # the switches, then the steps that entered, measured after them
+            old_leaders = sim.leader[entered].copy()
+            sim._switch(entered, zone[entered])
+            resume = np.zeros(B, dtype=bool)
+            resume[entered] = True
+            segment_kernels.drive(self, resume, resume, stats, status, zone)
+            decided = status[entered] == segment_kernels.DECISION
+            if decided.any():
+                self._decide(entered[decided], old_leaders[decided])
+        return self._segments(*stats)
+
+    def _segments(self, reward, fe_sum, steps, held_steps, last_above, final_fe, min_sep, hit,
+                  terminated, truncated):
+        """``_drive``'s results from the segments' running statistics."""
+        settled = (held_steps > 0) & (last_above < held_steps - 1)
+        seg = dict(segment_steps=steps, segment_formation_error=fe_sum / np.maximum(steps, 1),
+                   segment_final_formation_error=final_fe,
+                   settle_time=np.where(settled, (last_above + 2) * self.dt, np.nan),
+                   leader=self.sim.leader.copy(), collision=hit, min_separation=min_sep)
+        return reward, terminated, truncated, seg
+
+    def _drive_steps(self, driving):
+        """:meth:`_drive` in Python, step by step for the whole batch (the numpy backend's, and
+        the reference the compiled loop is tested against)."""
         sim, B, w, dt = self.sim, self.num_envs, self.w, self.dt
         driving = driving.copy()
         reward, fe_sum = np.zeros(B), np.zeros(B)
@@ -313,12 +360,8 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
                     self._decide(entered, old_leaders[entered])
                     driving[entered] = False
         self._sim_obs = obs
-        settled = (held_steps > 0) & (last_above < held_steps - 1)
-        seg = dict(segment_steps=steps, segment_formation_error=fe_sum / np.maximum(steps, 1),
-                   segment_final_formation_error=final_fe,
-                   settle_time=np.where(settled, (last_above + 2) * dt, np.nan),
-                   leader=sim.leader.copy(), collision=hit, min_separation=min_sep)
-        return reward, terminated, truncated, seg
+        return self._segments(reward, fe_sum, steps, held_steps, last_above, final_fe, min_sep,
+                              hit, terminated, truncated)
 
     def _refresh(self, ids):
         """The controller's observations of environments ``ids`` after their state changed."""
