@@ -3,11 +3,13 @@
 
     python benchmarks/leader_decisions.py                       # six_robots, B = 1, 64
     python benchmarks/leader_decisions.py --batch 1 64 256 --seconds 5
+    python benchmarks/leader_decisions.py --scenario generated   # the family's first mission
 
 Every env takes the ``--rule`` (default ``specialist``) at each decision; autoresets are
 included (an episode's drive to its first decision counts as time, not as a decision).  Each
 figure is the median of ``--repeats`` timed runs of ``--seconds`` each; the ratios are to the
-legacy wrapper's median in the same run.
+legacy wrapper's median in the same run.  ``--scenario generated`` times one fixed mission of
+the ``generated`` family (its mission 0 for seed 0), the same for both envs.
 """
 
 from __future__ import annotations
@@ -53,6 +55,14 @@ def vec_rate(scenario, num_envs, seconds, backend=None, rule="specialist"):
     return decisions / (time.perf_counter() - start)
 
 
+def scenario_of(name):
+    """A built-in scenario's name, or for ``generated`` the family's mission 0 (a Scenario)."""
+    from formation_env import generate
+
+    family = generate.family(name)
+    return name if family is None else family.draw(family.mission_seed(0, 0))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="six_robots")
@@ -63,9 +73,10 @@ def main(argv=None):
     p.add_argument("--rule", default="specialist", choices=["specialist", "nearest_capable",
                                                              "min_travel"])
     args = p.parse_args(argv)
+    scenario = scenario_of(args.scenario)
     rows = [("legacy LeaderSelectWrapper", 1,
-             lambda: legacy_rate(args.scenario, args.seconds, args.rule))]
-    rows += [("LeaderSelectVecEnv", b, lambda b=b: vec_rate(args.scenario, b, args.seconds,
+             lambda: legacy_rate(scenario, args.seconds, args.rule))]
+    rows += [("LeaderSelectVecEnv", b, lambda b=b: vec_rate(scenario, b, args.seconds,
                                                            args.backend, args.rule))
              for b in args.batch]
     medians = []

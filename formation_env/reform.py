@@ -180,8 +180,8 @@ def planned_offsets(start, target, elapsed, duration, windows):
     its rates zero.  Per robot and axis: :func:`planned_axis`."""
     elapsed = np.asarray(elapsed)[..., None]
     safe = np.where((elapsed < duration) & (duration > 0.0), duration, 1.0)
-    return planned_axis(elapsed[..., None], duration[..., None], duration_cubed(safe)[..., None],
-                        windows[..., 0], windows[..., 1], start, target)
+    return planned_axis(start, target, elapsed[..., None], duration[..., None], windows[..., 0],
+                        windows[..., 1], duration_cubed(safe)[..., None])
 
 
 def duration_cubed(duration):
@@ -191,11 +191,13 @@ def duration_cubed(duration):
 
 
 @elementwise
-def planned_axis(elapsed, duration, cubed, begin, end, start, target):
+def planned_axis(start, target, elapsed, duration, begin, end, cubed):
     """One robot's offset along one axis and its first three time derivatives, ``elapsed``
     seconds into its plan of ``duration`` (``cubed``: :func:`duration_cubed` of it) from
     ``start`` to ``target``, that axis moving over the window ``(begin, end)`` (fractions of
-    ``duration``) along :func:`smooth_trapezoid`; ``target`` and zero rates outside the plan."""
+    ``duration``) along :func:`smooth_trapezoid`; ``target`` and zero rates outside the plan.
+    Per element (``ops.elementwise``): :func:`planned_offsets` calls it on arrays, the compiled
+    segment loop (``segment_kernels``) on one robot and axis."""
     moving = (elapsed < duration) & (duration > 0.0)
     safe = select(moving, duration, 1.0)
     tau = select(moving, elapsed / safe, 1.0)

@@ -91,13 +91,13 @@ def _planned(b, time, plan, prior, offsets, rate1, rate2, rate3):
         return False
     for i in range(N):
         for a in range(2):
-            o, o1, o2, o3 = reform.planned_axis(elapsed, duration[b, i], cubed[b, i],
-                                                windows[b, i, a, 0], windows[b, i, a, 1],
-                                                start[b, i, a], target[b, i, a])
+            o, o1, o2, o3 = reform.planned_axis(
+                start[b, i, a], target[b, i, a], elapsed, duration[b, i], windows[b, i, a, 0],
+                windows[b, i, a, 1], cubed[b, i])
             if prior_running:  # an interrupted plan completes beside the new one
                 q, q1, q2, q3 = reform.planned_axis(
-                    prior_elapsed, p_duration[b, i], p_cubed[b, i], p_windows[b, i, a, 0],
-                    p_windows[b, i, a, 1], p_start[b, i, a], p_target[b, i, a])
+                    p_start[b, i, a], p_target[b, i, a], prior_elapsed, p_duration[b, i],
+                    p_windows[b, i, a, 0], p_windows[b, i, a, 1], p_cubed[b, i])
                 o, o1, o2, o3 = o + (q - p_target[b, i, a]), o1 + q1, o2 + q2, o3 + q3
             offsets[b, i, a], rate1[b, i, a], rate2[b, i, a], rate3[b, i, a] = o, o1, o2, o3
     return True

@@ -324,3 +324,67 @@ def test_numpy_and_numba_leader_envs_agree_bit_for_bit():
         runs.append(out)
     for a, b in zip(*runs):
         assert np.array_equal(a, b)
+
+
+def _leaves(x, out):
+    """Every array of a step's results (dicts by key, object arrays element by element)."""
+    if isinstance(x, dict):
+        for k in sorted(x):
+            _leaves(x[k], out)
+    elif isinstance(x, (tuple, list)) or (isinstance(x, np.ndarray) and x.dtype == object):
+        for y in x:
+            _leaves(y, out)
+    else:
+        out.append(np.asarray(x))
+    return out
+
+
+def _segments_run(scenario, num_envs, steps, compiled, seed=5, **kwargs):
+    """Results of ``steps`` decisions (rule and random choices alternating), the simulation
+    state after each, whether an interrupted plan was ever under way and the truncations."""
+    venv = LeaderSelectVecEnv(scenario, num_envs, seed=seed, **kwargs)
+    assert venv.compiled_segments  # numba: the compiled loop applies
+    venv.compiled_segments = compiled
+    rng = np.random.default_rng(seed)
+    out, prior, truncations = [venv.reset()], False, 0
+    for k in range(steps):
+        actions = (venv.rule_actions(("nearest_capable", "min_travel")[k % 4 // 2]) if k % 2
+                   else rng.integers(0, venv.num_robots, num_envs))
+        out.append(venv.step(actions))
+        truncations += int(out[-1][3].sum())
+        sim = venv.sim
+        out.append([a.copy() for a in (sim.state, sim.time, sim.leader, sim.slots,
+                                       sim.reform_duration)])
+        prior |= bool(((sim.time - sim.prior_plan[4])[:, None] < sim.prior_plan[2]).any())
+    return _leaves(out, []), prior, truncations
+
+
+@pytest.mark.parametrize("scenario, num_envs, steps, kwargs", [
+    ("paper", 3, 6, {}),  # the instant exchange, a straight path
+    ("six_robots", 5, 9, {}),  # planned re-formation, interrupted plans, a circle
+    ("six_robots", 4, 6, dict(max_cycles=500, start_jitter=0.3)),  # truncations, early ends
+    ("generated", 6, 10, {}),  # blended re-formation, min_travel slots, new missions
+])
+def test_compiled_segments_equal_the_python_loop(scenario, num_envs, steps, kwargs):
+    # the compiled segment loop (segment_kernels) against LeaderSelectVecEnv._drive_steps,
+    # every observation, reward, flag, info and the simulation state, byte for byte
+    (fast, prior, truncations), (slow, _, _) = (_segments_run(scenario, num_envs, steps, compiled,
+                                                       **kwargs) for compiled in (True, False))
+    assert len(fast) == len(slow) > 100
+    for k, (a, b) in enumerate(zip(fast, slow)):
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), k
+    if scenario == "six_robots" and not kwargs:
+        assert prior  # an interrupted plan completed beside a new one
+    assert (truncations > 0) == ("max_cycles" in kwargs)
+
+
+def test_compiled_segments_apply_where_they_can():
+    from formation_env import segment_kernels
+
+    assert LeaderSelectVecEnv("six_robots", 2, seed=0).compiled_segments
+    assert not LeaderSelectVecEnv("six_robots", 2, seed=0, backend="numpy").compiled_segments
+    cbf = LeaderSelectVecEnv("six_robots", 2, seed=0, control={"safety": "cbf"})
+    assert not cbf.compiled_segments and not segment_kernels.supports(cbf.sim, cbf.max_cycles)
+    # beyond the path-frame table's steps the Python loop runs
+    long = LeaderSelectVecEnv("paper", 1, seed=0, max_cycles=10**7)
+    assert not long.compiled_segments
