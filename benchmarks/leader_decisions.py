@@ -4,12 +4,15 @@
     python benchmarks/leader_decisions.py                       # six_robots, B = 1, 64
     python benchmarks/leader_decisions.py --batch 1 64 256 --seconds 5
     python benchmarks/leader_decisions.py --scenario generated   # the family's first mission
+    python benchmarks/leader_decisions.py --reform exchange      # six_robots without planning
 
 Every env takes the ``--rule`` (default ``specialist``) at each decision; autoresets are
 included (an episode's drive to its first decision counts as time, not as a decision).  Each
 figure is the median of ``--repeats`` timed runs of ``--seconds`` each; the ratios are to the
 legacy wrapper's median in the same run.  ``--scenario generated`` times one fixed mission of
-the ``generated`` family (its mission 0 for seed 0), the same for both envs.
+the ``generated`` family (its mission 0 for seed 0), the same for both envs; ``--reform``
+overrides the scenario's ``control.reform`` for both (``exchange``: no planned transitions,
+whose planning, ``reform.plan`` at every switch, is most of six_robots' time).
 """
 
 from __future__ import annotations
@@ -55,12 +58,15 @@ def vec_rate(scenario, num_envs, seconds, backend=None, rule="specialist"):
     return decisions / (time.perf_counter() - start)
 
 
-def scenario_of(name):
-    """A built-in scenario's name, or for ``generated`` the family's mission 0 (a Scenario)."""
+def scenario_of(name, reform=None):
+    """A built-in scenario (for ``generated`` the family's mission 0), with ``control.reform``
+    overridden by ``reform`` unless it is None."""
     from formation_env import generate
+    from formation_env.scenario import load_scenario
 
     family = generate.family(name)
-    return name if family is None else family.draw(family.mission_seed(0, 0))
+    scenario = load_scenario(name) if family is None else family.draw(family.mission_seed(0, 0))
+    return scenario if reform is None else load_scenario(scenario, control={"reform": reform})
 
 
 def main(argv=None):
@@ -72,8 +78,10 @@ def main(argv=None):
     p.add_argument("--backend", default=None)
     p.add_argument("--rule", default="specialist", choices=["specialist", "nearest_capable",
                                                              "min_travel"])
+    p.add_argument("--reform", default=None, choices=["exchange", "planned"],
+                   help="override the scenario's control.reform (both envs)")
     args = p.parse_args(argv)
-    scenario = scenario_of(args.scenario)
+    scenario = scenario_of(args.scenario, args.reform)
     rows = [("legacy LeaderSelectWrapper", 1,
              lambda: legacy_rate(scenario, args.seconds, args.rule))]
     rows += [("LeaderSelectVecEnv", b, lambda b=b: vec_rate(scenario, b, args.seconds,
@@ -83,8 +91,9 @@ def main(argv=None):
     for _ in range(args.repeats):  # interleaved, so machine noise hits every row alike
         medians.append([run() for _, _, run in rows])
     rates = [statistics.median(col) for col in zip(*medians)]
-    print(f"scenario {args.scenario}, rule {args.rule}, {args.repeats} x {args.seconds:g} s per "
-          f"row")
+    reform = "" if args.reform is None else f", control.reform = {args.reform}"
+    print(f"scenario {args.scenario}{reform}, rule {args.rule}, {args.repeats} x "
+          f"{args.seconds:g} s per row")
     print("| env | B | decisions/s (median) | x legacy |")
     print("|---|---|---|---|")
     for (name, b, _), rate in zip(rows, rates):

@@ -190,7 +190,7 @@ def duration_cubed(duration):
     return np.asarray(duration) ** 3
 
 
-@elementwise
+@elementwise(inline=False)  # called twice per robot and axis: compiled once
 def planned_axis(start, target, elapsed, duration, begin, end, cubed):
     """One robot's offset along one axis and its first three time derivatives, ``elapsed``
     seconds into its plan of ``duration`` (``cubed``: :func:`duration_cubed` of it) from

@@ -15,7 +15,8 @@ Nothing here is a formula: the step is kernels.py's, the offsets of planned re-f
 before the call, :func:`planned_inputs`: the one place this module depends on the plans), and
 the statistics are the ones the Python loop of ``wrappers/leader.py`` keeps (its docstring),
 written here in the same order of operations.  Environments are independent, so each runs its
-whole segment before the next: the same numbers as the batch stepping in lockstep
+whole segment on its own, in shares over a few threads (:func:`_run`; one thread per
+environment: the same bits for any thread count): the same numbers as the batch stepping in lockstep
 (``tests/test_leader.py`` compares both loops step for step on several scenarios).
 
 Supported: the numba backend, every re-formation (``exchange``, ``planned``, ``blend``: the
@@ -27,6 +28,8 @@ loop (the reference the tests compare with).
 from __future__ import annotations
 
 import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
@@ -226,6 +229,27 @@ _SOURCES = int.from_bytes(hashlib.sha256(b"".join(
     Path(m.__file__).read_bytes() for m in (kernels, reform))).digest()[:7], "little")
 _drive = numba.njit(cache=True, nogil=True, error_model="numpy")(
     _make_drive(kernels.FORMULAS ^ _SOURCES))
+_pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the environments
+
+
+def _run(driving, *args):
+    """:func:`_drive` of the environments ``driving``, in shares over :func:`kernels.threads`
+    Python threads (the loop releases the GIL; every environment is computed by one thread, so
+    the bits are the same for any count), serially in a forked process or for one env."""
+    global _pool
+    ids = np.flatnonzero(driving)
+    count = 1 if kernels._forked else min(kernels.threads(), len(ids))
+    if count <= 1:
+        return _drive(driving, *args)
+    if _pool is None or _pool[0] != os.getpid() or _pool[1]._max_workers < count:
+        _pool = os.getpid(), ThreadPoolExecutor(count, thread_name_prefix="segments")
+    shares = []
+    for k in range(count):  # interleaved: each share gets long and short segments alike
+        share = np.zeros_like(driving)
+        share[ids[k::count]] = True
+        shares.append(share)
+    for done in [_pool[1].submit(_drive, share, *args) for share in shares]:
+        done.result()
 
 
 def drive(venv, driving, resume, stats, status, entry_zone):
@@ -252,7 +276,7 @@ def drive(venv, driving, resume, stats, status, entry_zone):
     w = venv.w
     wrapper = (w["formation"], w["separation"], w["task"], w["collision"],
                venv.settle_threshold, venv.safe_distance, venv.dt, int(venv.max_cycles))
-    _drive(driving, resume, sim_arrays,
+    _run(driving, resume, sim_arrays,
            (terms["coriolis_on"], terms["friction_on"], *sim._advance_constants),
            (d, zone_flags, task_led, high, body_gap, reach, path_end, bool(terminate)), weights,
            controller, REFORMS.index(ctl.reform), plan, prior, blend_inputs(sim), wrapper, stats,

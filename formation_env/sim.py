@@ -652,9 +652,8 @@ class Simulation:
             return slots.reshape(E, K, -1)
         if slot_positions is None:
             slot_positions = self.slot_positions(envs)[0]
-        return np.array([[zones.min_travel_slots(self.state[b, :, :2], slot_positions[e], j)
-                          for j in leaders[e]] for e, b in enumerate(envs)],
-                        dtype=np.int64).reshape(E, K, self.num_robots)
+        return zones.min_travel_slots(self.state[envs, None, :, :2], slot_positions[:, None],
+                                      leaders).astype(np.int64)
 
     def travel(self, envs, slot_positions=None):
         """``(E, N, N)``: the distance of each robot (last axis) to its new slot if robot ``j``

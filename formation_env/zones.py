@@ -78,18 +78,30 @@ def exchange_slots(slot_of_robot, old_leader, new_leader):
 def min_travel_slots(positions, slot_positions, new_leader):
     """Slots that minimise the total distance travelled, the new leader fixed to slot 0.
 
-    ``positions (N, 2)`` are the robots', ``slot_positions (N, 2)`` where each slot is now; the
-    followers are matched to slots 1..N-1 by the Hungarian method.
+    ``positions (..., N, 2)`` are the robots', ``slot_positions (..., N, 2)`` where each slot
+    is now, ``new_leader`` an int or ``(...)``; the followers are matched to slots 1..N-1 by
+    the Hungarian method, one assignment per leading index.  Returns ``(..., N)`` slots.
     """
     from scipy.optimize import linear_sum_assignment
 
-    n = len(positions)
-    followers = np.array([i for i in range(n) if i != new_leader], dtype=int)
-    cost = np.linalg.norm(positions[followers, None, :] - slot_positions[None, 1:, :], axis=-1)
-    rows, cols = linear_sum_assignment(cost)
-    slots = np.zeros(n, dtype=int)
-    slots[followers[rows]] = cols + 1
-    return slots
+    positions, slot_positions = np.asarray(positions), np.asarray(slot_positions)
+    lead = np.asarray(new_leader)
+    n = positions.shape[-2]
+    shape = np.broadcast_shapes(positions.shape[:-2], slot_positions.shape[:-2], lead.shape)
+    robots = np.broadcast_to(positions, shape + (n, 2)).reshape(-1, n, 2)
+    slots_now = np.broadcast_to(slot_positions, shape + (n, 2)).reshape(-1, n, 2)
+    lead = np.broadcast_to(lead, shape).reshape(-1)
+    others = np.array([[i for i in range(n) if i != j] for j in range(n)],
+                      dtype=int).reshape(n, n - 1)
+    followers = others[lead]  # (M, N - 1)
+    rows_of = np.arange(len(lead))[:, None]
+    cost = np.linalg.norm(robots[rows_of, followers][:, :, None, :]
+                          - slots_now[:, None, 1:, :], axis=-1)  # (M, N - 1, N - 1)
+    slots = np.zeros((len(lead), n), dtype=int)
+    for m in range(len(lead)):
+        rows, cols = linear_sum_assignment(cost[m])
+        slots[m, followers[m, rows]] = cols + 1
+    return slots.reshape(shape + (n,))
 
 
 def predicted_reform_time(delta, speed, k1, k3, tolerance=REFORM_TOLERANCE):
