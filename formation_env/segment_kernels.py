@@ -17,7 +17,7 @@ the statistics are the ones the Python loop of ``wrappers/leader.py`` keeps (its
 written here in the same order of operations.  Environments are independent, so each runs its
 whole segment on its own, in shares over a few threads (:func:`_run`; one thread per
 environment: the same bits for any thread count): the same numbers as the batch stepping in lockstep
-(``tests/test_leader.py`` compares both loops step for step on several scenarios).
+(``tests/test_leader.py`` compares both loops decision for decision on several scenarios).
 
 Supported: the numba backend, every re-formation (``exchange``, ``planned``, ``blend``: the
 blend's profile is tabulated by numpy before the call, :func:`blend_inputs`), no barrier filter

@@ -124,6 +124,10 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
     environment that ends restarts in the same mission until every environment has ended once,
     when all move to the next mission and those mid-episode are truncated (their decision
     observation in ``final_obs``, so value bootstrapping stays correct).
+
+    ``compiled_segments``: whether each segment between decisions is driven by one compiled
+    call (:mod:`formation_env.segment_kernels`: the numba backend without the barrier filter),
+    else step by step in Python (the same numbers).
     """
 
     metadata = {"autoreset_mode": _SAME_STEP, "render_modes": []}
