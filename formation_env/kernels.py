@@ -341,9 +341,165 @@ def _make_evaluate(parallel, formulas):
     return numba.njit(cache=True, nogil=True, parallel=parallel)(evaluate)
 
 
+# --- step: Simulation.transition (step, switch, evaluate, episode end and restart in one pass) --
+
+
+@_inner  # rare: a call, not inlined
+def _exchange_switch(b, zone, time, leader, slots, active_zone, offset_start, offset_target,
+                     switch_time, prior_leader, prior_slots, specialist, shape_offsets):
+    """:meth:`Simulation._switch` of environment ``b`` into ``zone`` under the rules the fused
+    step takes (``Simulation.fused``): the zone's specialist leads (``leader_rule =
+    "specialist"``), old and new leader swap slots (``slot_assignment = "exchange"``,
+    ``zones.exchange_slots``) and the slots jump (``reform = "exchange"``: the offsets are the
+    target's, so a blend would start from the old target)."""
+    N = slots.shape[1]
+    old, new = leader[b], specialist[zone]
+    for i in range(N):
+        prior_slots[b, i] = slots[b, i]
+        offset_start[b, i, 0], offset_start[b, i, 1] = offset_target[b, i, 0], offset_target[b, i, 1]
+    prior_leader[b] = old
+    switch_time[b] = time[b]
+    active_zone[b] = zone
+    leader[b] = new
+    slots[b, old], slots[b, new] = prior_slots[b, new], prior_slots[b, old]
+    for i in range(N):
+        k = slots[b, i]
+        offset_target[b, i, 0], offset_target[b, i, 1] = shape_offsets[zone, k, 0], shape_offsets[
+            zone, k, 1]
+
+
+@_inner  # rare: a call, not inlined
+def _restart(b, start, state, time, steps, switch_time, leader, slots, active_zone, current,
+             offset_start, offset_target, prior_leader, prior_slots, obs, final):
+    """:meth:`Simulation.reset` of environment ``b`` to the scenario's start, from ``start``
+    (``Simulation._restart_template``: the arrays of an environment just reset), except for
+    the disturbances (drawn by the caller); its observation row moves to ``final``."""
+    (start_state, start_obs, start_slots, start_offset_start, start_offset_target,
+     start_prior_slots, start_ints) = start
+    N = state.shape[1]
+    for i in range(N):
+        for k in range(obs.shape[2]):
+            final[b, i, k] = obs[b, i, k]
+            obs[b, i, k] = start_obs[i, k]
+        for k in range(state.shape[2]):
+            state[b, i, k] = start_state[i, k]
+        slots[b, i] = start_slots[i]
+        offset_start[b, i, 0], offset_start[b, i, 1] = start_offset_start[i, 0], \
+            start_offset_start[i, 1]
+        offset_target[b, i, 0], offset_target[b, i, 1] = start_offset_target[i, 0], \
+            start_offset_target[i, 1]
+        if start_ints[4]:  # the start switched zone: _prior_slots were written
+            prior_slots[b, i] = start_prior_slots[i]
+    time[b] = switch_time[b] = 0.0
+    steps[b] = 0
+    leader[b], active_zone[b], current[b], prior_leader[b] = (start_ints[0], start_ints[1],
+                                                              start_ints[2], start_ints[3])
+
+
+def _make_step(parallel, formulas):
+    def step(state, heading, action, time, steps, active_zone, mbar_v, mbar_w, coriolis,
+             viscous, coulomb, coriolis_on, friction_on, disturbance, disturbed, torque_limit,
+             wheel_radius, half_axle, d, dt, substeps, zone_bounds, switch_bounds, use_margin,
+             frame_table, leader, slots, offset_start, offset_target, switch_time, prior_leader,
+             prior_slots, specialist, shape_offsets, zone_flags, task_led_table,
+             observation_high, obs_size, body_gap, reach, path_end, weights,
+             terminate_on_collision, max_cycles, start_state, start_obs, start_slots,
+             start_offset_start, start_offset_target, start_prior_slots, start_ints):
+        """:meth:`Simulation.transition`: for each environment in one pass, the actions clipped
+        into [-1, 1] (in place) and scaled to torques, :func:`advance`, a zone switch
+        (:func:`_exchange_switch`), :func:`evaluate`, the episode end
+        (``measures.episode_end``) and, if it ended, the restart (:func:`_restart`).  Updates
+        ``steps``, ``leader``, ``slots``, ``active_zone``, ``offset_start``, ``offset_target``,
+        ``switch_time``, ``prior_leader``, ``prior_slots`` in place; returns the new ``state``,
+        ``time`` and ``current_zone`` (restarted), the step's end state, ``info (6, B)``
+        int64 rows (``current_zone``, ``active_zone``, ``leader``, ``steps`` at the step's end,
+        the zone left by a switch, -2 for none, and the old leader), the observations
+        (restarted), rewards, ``terminated``, ``truncated``, the ended environments' last
+        observations ``final`` (rows of the others undefined) and the arrays of
+        ``measurements``."""
+        B, N = state.shape[0], state.shape[1]
+        P = N * (N - 1) // 2
+        memo = heading.reshape(3, B * N)
+        torque = np.empty((B, N, 2))
+        end_state, next_state = np.empty_like(state), np.empty_like(state)
+        new_time = np.empty(B)
+        current, switch_zone = np.empty(B, np.int64), np.empty(B, np.int64)
+        entered = np.zeros(B, np.bool_)
+        obs = np.empty((B, N, obs_size), np.float32)
+        final = np.empty((B, N, obs_size), np.float32)
+        separations, gaps = np.empty((B, P)), np.empty((B, P))
+        min_separation = np.empty(B)
+        collision = np.zeros(B, np.bool_)
+        robot_collision = np.zeros((B, N), np.bool_)
+        tracking, intrusion = np.empty((B, N)), np.empty((B, N))
+        formation_error = np.empty(B)
+        task_led = np.empty(B, np.bool_)
+        path_complete = np.empty(B, np.bool_)
+        rewards = np.empty((B, N))
+        terminated, truncated = np.empty(B, np.bool_), np.empty(B, np.bool_)
+        info = np.empty((6, B), np.int64)
+        low = -observation_high
+        no_rates = np.zeros((1, 1, 2))
+        assert formulas  # the formulas' digest: in the closure, so in numba's cache key
+        threads = numba.get_num_threads()
+        chunks = min(B, 4 * threads) if parallel and threads > 1 else 1
+        size = -(-B // chunks)  # chunks of envs, one prange iteration each
+        count = -(-B // size)
+        advance_inputs = (state, memo, torque, time, steps, active_zone, mbar_v, mbar_w,
+                          coriolis, viscous, coulomb, disturbance)
+        advance_constants = (coriolis_on, friction_on, disturbed, torque_limit, wheel_radius,
+                             half_axle, d, dt, substeps, zone_bounds, switch_bounds, use_margin)
+        advance_outputs = (end_state, new_time, current, switch_zone, entered)
+        evaluate_inputs = (end_state, memo, frame_table, steps, offset_target, no_rates,
+                           no_rates, no_rates, leader, active_zone, new_time, action)
+        evaluate_constants = (False, d, zone_flags, task_led_table, low, observation_high,
+                              body_gap, reach, path_end, terminate_on_collision)
+        evaluate_outputs = (obs, rewards, separations, min_separation, gaps, collision,
+                            robot_collision, tracking, formation_error, intrusion, task_led,
+                            path_complete)
+        start = (start_state, start_obs, start_slots, start_offset_start, start_offset_target,
+                 start_prior_slots, start_ints)
+        for chunk in numba.prange(count):  # chunks of environments, each in the order of step
+            first, stop = chunk * size, min(B, (chunk + 1) * size)
+            for b in range(first, stop):
+                for i in range(N):
+                    for k in range(2):  # checks.clip_unit, then the torque [N m]
+                        a = action[b, i, k] = ops.clip(action[b, i, k], -1.0, 1.0)
+                        torque[b, i, k] = a * torque_limit
+            _advance_envs(first, stop, advance_inputs, advance_constants, advance_outputs)
+            for b in range(first, stop):
+                info[4, b], info[5, b] = -2, leader[b]
+                if entered[b]:
+                    info[4, b] = active_zone[b]
+                    _exchange_switch(b, switch_zone[b], new_time, leader, slots, active_zone,
+                                     offset_start, offset_target, switch_time, prior_leader,
+                                     prior_slots, specialist, shape_offsets)
+            _evaluate_envs(first, stop, evaluate_inputs, evaluate_constants, weights,
+                           evaluate_outputs)
+            for b in range(first, stop):
+                end, cut = measures.episode_end(path_complete[b], collision[b],
+                                                terminate_on_collision, steps[b], max_cycles)
+                terminated[b], truncated[b] = end, cut
+                info[0, b], info[1, b], info[2, b], info[3, b] = (current[b], active_zone[b],
+                                                                  leader[b], steps[b])
+                for i in range(N):
+                    for k in range(state.shape[2]):
+                        next_state[b, i, k] = end_state[b, i, k]
+                if end or cut:
+                    _restart(b, start, next_state, new_time, steps, switch_time, leader, slots,
+                             active_zone, current, offset_start, offset_target, prior_leader,
+                             prior_slots, obs, final)
+        return (next_state, new_time, current, end_state, info, obs, rewards, terminated,
+                truncated, final, separations, min_separation, gaps, collision, robot_collision,
+                tracking, formation_error, intrusion, task_led, path_complete)
+
+    return numba.njit(cache=True, nogil=True, parallel=parallel)(step)
+
+
 # serial and parallel drivers; the closure over FORMULAS keys their numba cache to the formulas
 _ADVANCE = {p: _make_advance(p, FORMULAS) for p in (False, True)}
 _EVALUATE = {p: _make_evaluate(p, FORMULAS) for p in (False, True)}
+_STEP = {p: _make_step(p, FORMULAS) for p in (False, True)}
 
 
 _forked = False  # in a process forked from one that may have started numba's threads
@@ -407,6 +563,15 @@ def evaluate(state, *args):
     return _EVALUATE[chunks > 1](state, *args, chunks)
 
 
+def step(state, *args):
+    """The compiled :meth:`Simulation.transition` (``_make_step``): one parallel region for a
+    large batch (its chunks from numba's thread count, read inside), else serial."""
+    if not _started:
+        threads()
+    parallel = not _forked and state.shape[0] * state.shape[1] >= PARALLEL_MIN_ROBOTS
+    return _STEP[parallel](state, *args)
+
+
 # --- the paper's controller on observations (policies.ReferencePolicy) ---------------------------
 
 
@@ -449,4 +614,20 @@ def reference_actions(obs, num_robots, num_tasks, k1, k2, k3, K1, K2, gain, reac
                                        half_axle)
         out[m, 0] = np.float32(max(min(tr / torque_limit, 1.0), -1.0))
         out[m, 1] = np.float32(max(min(tl / torque_limit, 1.0), -1.0))
+    return out
+
+
+# --- random numbers (Simulation._draw_disturbance) -----------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)  # calls no formula module: its own file keys its cache
+def uniforms(next_double, states, count):
+    """``(E, count)``: ``count`` doubles from each of ``E`` bit generators, exactly what
+    ``numpy.random.Generator.random(count)`` of each would draw (and advancing each the same):
+    ``next_double`` is their ``bit_generator.ctypes.next_double`` (one type of bit generator
+    for all), ``states`` their ``bit_generator.ctypes.state_address``."""
+    out = np.empty((states.shape[0], count))
+    for e in range(states.shape[0]):
+        for k in range(count):
+            out[e, k] = next_double(states[e])
     return out

@@ -78,3 +78,12 @@ def reward(tracking_error, formation_error, intrusion, collided, effort, task_le
             + w.effort * effort)
     r = (1.0 - w.task) / (1.0 + cost) + w.task * task_led
     return select(crashed, -w.crash_penalty, select(collided, -1.0, r))
+
+
+@elementwise
+def episode_end(path_complete, collision, terminate_on_collision, steps, max_cycles):
+    """``(terminated, truncated)`` after a step: terminated at the path's end, or on a body
+    collision if the scenario has ``terminate_on_collision``; truncated after ``max_cycles``
+    steps and not terminated (at most one of them)."""
+    terminated = path_complete | (terminate_on_collision & collision)
+    return terminated, select(terminated, False, steps >= max_cycles)

@@ -176,6 +176,7 @@ class Simulation:
             self.d, self._zone_flags, self._task_led, self.observation_high, self.obs_size,
             2 * s.model.body_radius, self.gains.repulsion_range, self._path_end,
             self._reward_weights, bool(s.terminate_on_collision))
+        self._step_constants = self._evaluate_constants[1:]  # (d is in _advance_constants)
         self._no_rates = np.zeros((1, 1, 2))
         self._heading = np.full((3, B, N), np.nan)  # kernels._cos_sin's memo
 
@@ -215,9 +216,23 @@ class Simulation:
         self.disturbance = np.zeros((B, N, 4, 2))  # bias, amplitude, frequency [Hz], phase
         self.np_random = [None] * B
         self._plant_terms = dict(friction_on=False, coriolis_on=bool(self.plant.coriolis.any()))
+        ctl = s.control
+        # transition() steps in one compiled pass (switches and restarts included) under these
+        # rules; otherwise the batched env calls step, evaluate, episode_end and reset
+        self.fused = (self.backend == "numba" and ctl.reform == "exchange"
+                      and ctl.leader_rule == "specialist" and ctl.slot_assignment == "exchange"
+                      and not self.observe_disturbance)
+        self._restart = None  # the arrays of an environment just reset, see _restart_template
+        self._rng_states = {}  # the generators' state addresses, see _rng_table
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_rng_states"] = {}  # addresses in this process's memory
+        return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
+        self._rng_states = {}
         if self.backend == "numba" and kernels is None:  # unpickled where numba is missing
             self.backend = "numpy"
 
@@ -236,12 +251,7 @@ class Simulation:
         ids = np.arange(self.num_envs) if env_ids is None else np.atleast_1d(env_ids)
         order = None if robot_order is None else checks.robot_order(robot_order, self.num_robots,
                                                                     len(ids), "robot_order")
-        rngs = [self.np_random[b] for b in ids]
-        for k, b in enumerate(ids):
-            seed = None if seeds is None else seeds[k]
-            if seed is not None or rngs[k] is None:
-                self.np_random[b] = rngs[k] = seeding.np_random(seed)[0]
-        self._draw_disturbance(ids, rngs)
+        self._draw_disturbance(ids, self._generators(ids, seeds))
         self.time[ids] = 0.0
         self.steps[ids] = 0
         self.switch_time[ids] = 0.0
@@ -316,15 +326,60 @@ class Simulation:
             self.prior_plan[2][envs] = 0.0
         self._prior_leader[ids] = -1
 
+    def _generators(self, ids, seeds=None):
+        """The generators of environments ``ids``, (re)seeded with ``seeds`` (one int or None
+        per env; None keeps the env's generator, seeding it from OS entropy the first time)."""
+        gens = self.np_random
+        ids = ids.tolist() if isinstance(ids, np.ndarray) else list(ids)
+        rngs = [gens[b] for b in ids]
+        if seeds is not None or any(r is None for r in rngs):
+            for k, b in enumerate(ids):
+                seed = None if seeds is None else seeds[k]
+                if seed is not None or rngs[k] is None:
+                    gens[b] = rngs[k] = seeding.np_random(seed)[0]
+        return rngs
+
+    def _uniforms(self, ids, rngs, count):
+        """``(len(ids), count)``: ``rngs[k].random(count)`` of the generator of each
+        environment ``ids[k]``, drawn by one compiled call (``kernels.uniforms``: the same
+        numbers, the generators advanced the same) when numba is installed and every one of
+        them is a distinct PCG64 (gymnasium's), else one call per generator."""
+        table = self._rng_table(ids, rngs)
+        if table is None:
+            return np.stack([rng.random(count) for rng in rngs]) if rngs else np.empty((0, count))
+        addresses, next_double = table
+        return kernels.uniforms(next_double, addresses[ids], count)
+
+    def _rng_table(self, ids, rngs):
+        """The state addresses ``(B,)`` of the environments' generators and their
+        ``next_double``, rebuilt when ``np_random`` changed (None if a generator is missing, not
+        a PCG64 or shared by two environments, or numba is not there to compile)."""
+        if kernels is None or kernels.numba.config.DISABLE_JIT:
+            return None
+        cached = self._rng_states
+        if not cached or any(r is not cached["seen"][b] for b, r in zip(ids.tolist(), rngs)):
+            cached.clear()
+            gens = list(self.np_random)
+            addresses = np.zeros(self.num_envs, dtype=np.uintp)
+            if len({id(g) for g in gens}) == len(gens):  # distinct: drawn in any order
+                for b, g in enumerate(gens):
+                    bits = getattr(g, "bit_generator", None)
+                    if type(bits) is np.random.PCG64:
+                        addresses[b] = bits.ctypes.state_address
+                        cached.setdefault("next_double", bits.ctypes.next_double)
+            cached.update(seen=gens, addresses=addresses)  # seen: keeps the states alive
+        addresses = cached["addresses"]
+        if "next_double" not in cached or not addresses[ids].all():
+            return None
+        return addresses, cached["next_double"]
+
     def _draw_disturbance(self, ids, rngs):
         """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``,
         whatever is enabled, so streams never shift."""
         dist, n = self.scenario.disturbance, self.num_robots
-        if not self._disturbed:  # nothing to draw: the plant stays nominal, the streams move on
-            for rng in rngs:
-                rng.random((n, 12))
+        u = self._uniforms(ids, rngs, n * 12).reshape(len(rngs), n, 12)  # (envs, N, 12)
+        if not self._disturbed:  # nothing to use: the plant stays nominal, the streams move on
             return
-        u = np.stack([rng.random((n, 12)) for rng in rngs])  # (envs, N, 12)
 
         def lerp(bounds, x):
             return bounds[0] + (bounds[1] - bounds[0]) * x
@@ -420,10 +475,15 @@ class Simulation:
         last = int(steps.max()) if steps.size else 0
         if last >= FRAME_TABLE_LIMIT:
             return formation.path_frame(self.path, self.time[ids]).packed(), np.arange(len(steps))
+        return self._frames_to(last), steps
+
+    def _frames_to(self, last):
+        """The table of :meth:`_frame_table`, with rows for steps ``0..last`` at least
+        (``last < FRAME_TABLE_LIMIT``)."""
         if self._frames is None or last >= len(self._frames):
             count = min(max(2 * last + 2, self.scenario.max_steps + 2), FRAME_TABLE_LIMIT)
             self._frames = formation.path_frame(self.path, np.arange(count) * self.dt).packed()
-        return self._frames, steps
+        return self._frames
 
     def reference_state(self, ids=slice(None)) -> formation.References:
         """Every robot's reference now (pose, rates, heading's cos and sin), eqs (23-26)."""
@@ -518,8 +578,8 @@ class Simulation:
         Terminated: the path is complete, or two bodies overlap and the scenario has
         ``terminate_on_collision``.  Truncated: ``max_cycles`` steps taken and not terminated.
         """
-        terminated = m["path_complete"] | (self.scenario.terminate_on_collision & m["collision"])
-        return terminated, ~terminated & (self.steps >= max_cycles)
+        return measures.episode_end(m["path_complete"], m["collision"],
+                                    self.scenario.terminate_on_collision, self.steps, max_cycles)
 
     # --- stepping --------------------------------------------------------------------------------
 
@@ -599,13 +659,17 @@ class Simulation:
         self.active_zone[envs] = new_zones
         new_leaders = self.rule_leaders(ctl.leader_rule, envs)
         self._assign(envs, new_leaders)
+        return self._events(envs, self.time[envs], self.steps[envs], old_zones, new_zones,
+                            old_leaders, new_leaders)
+
+    def _events(self, envs, time, steps, old_zones, new_zones, old_leaders, new_leaders):
+        """The switch events (dicts) of environments ``envs``, given arrays over them."""
         names = self.zone_names
         return [dict(env=b, time=t, step=k, from_zone=names[z0], to_zone=names[z1],
                      old_leader=l0, new_leader=l1)
                 for b, t, k, z0, z1, l0, l1 in zip(
-                    envs.tolist(), self.time[envs].tolist(), self.steps[envs].tolist(),
-                    old_zones.tolist(), new_zones.tolist(), old_leaders.tolist(),
-                    new_leaders.tolist())]
+                    envs.tolist(), time.tolist(), steps.tolist(), old_zones.tolist(),
+                    new_zones.tolist(), old_leaders.tolist(), new_leaders.tolist())]
 
     def assign_leader(self, b, new_leader):
         """Override the leader chosen at the last switch (for learned leader selection): env
@@ -770,6 +834,68 @@ class Simulation:
             self.leader, self.active_zone, self.time, self._kernel_array(action, 2),
             *self._evaluate_constants)
         return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
+
+    def transition(self, action, max_cycles):
+        """One step of every environment with same-step autoreset, for the batched envs, when
+        :attr:`fused` (the numba backend; ``reform``, ``slot_assignment`` "exchange",
+        ``leader_rule`` "specialist", no barrier filter): in one compiled pass
+        (``kernels.step``) what :meth:`step` ``(clip(action) * torque_limit)``,
+        :meth:`evaluate` ``(clip(action))``, :meth:`episode_end` and :meth:`reset` ``(env_ids=
+        the ended ones)`` do, with the same bits.  ``action (B, N, 2)`` C-contiguous float64
+        normalised torques, clipped into [-1, 1] in place.
+
+        Returns ``(obs, m, rewards, terminated, truncated, end, info, events, final, ended)``:
+        the observations (of the next episode for the ended environments), measurements and
+        rewards of the step; ``end (B, N, 5)`` the state at the step's end; ``info (6, B)``
+        int64 rows ``current_zone``, ``active_zone``, ``leader`` and ``steps`` at the step's
+        end (then two rows for the switch events); the switch events; ``final[b] (N, obs_dim)``
+        the last observations of the ``ended`` environments (an index array)."""
+        steps = self.steps
+        last = int(steps.max()) + 1
+        if not self.fused or last >= FRAME_TABLE_LIMIT:
+            raise ValueError("transition: needs Simulation.fused and fewer than "
+                             "FRAME_TABLE_LIMIT steps; use step, evaluate and reset")
+        table = self._frames_to(last)
+        p, terms = self.plant, self._plant_terms
+        (state, time, current, end, info, obs, rewards, terminated, truncated, final,
+         *values) = kernels.step(
+            self.state, self._heading, action, self.time, steps, self.active_zone, p.mbar_v,
+            p.mbar_w, p.coriolis, p.viscous, p.coulomb, terms["coriolis_on"],
+            terms["friction_on"], self.disturbance, *self._advance_constants, table,
+            self.leader, self.slots, self.offset_start, self.offset_target, self.switch_time,
+            self._prior_leader, self._prior_slots, self.specialist, self.shape_offsets,
+            *self._step_constants, max_cycles, *self._restart_template())
+        self.state, self.time, self.current_zone = state, time, current
+        envs = np.flatnonzero(info[4] != -2)
+        events = []
+        if len(envs):
+            rows = info[:, envs]  # steps, from, to, old and new leader of the switches
+            events = self._events(envs, rows[3] * self.dt, rows[3], rows[4], rows[1], rows[5],
+                                  rows[2])
+        ended = np.flatnonzero(terminated | truncated)
+        if len(ended):
+            self._draw_disturbance(ended, self._generators(ended))
+        return (obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards, terminated,
+                truncated, end, info, events, final, ended)
+
+    def _restart_template(self):
+        """What :meth:`reset` without poses or order writes for an environment, apart from its
+        disturbances (the scenario's start: the same every episode), as ``kernels.step``
+        takes it: start state, observations, slots, offsets, prior slots and ``(leader,
+        active_zone, current_zone, prior leader, whether the start switched zone)``."""
+        if self._restart is None:
+            probe = Simulation(self.scenario, 1, self.backend)
+            probe.np_random = [np.random.default_rng(0)]  # its disturbances are not read
+            probe._prior_slots[:] = -1  # written only if the start switches zone
+            probe.reset()
+            switched = bool((probe._prior_slots >= 0).all())
+            ints = np.array([probe.leader[0], probe.active_zone[0], probe.current_zone[0],
+                             probe._prior_leader[0], switched], dtype=np.int64)
+            self._restart = (probe.state[0].copy(), probe.observations(probe.snapshot())[0],
+                             probe.slots[0].copy(), probe.offset_start[0].copy(),
+                             probe.offset_target[0].copy(),
+                             np.maximum(probe._prior_slots[0], 0), ints)
+        return self._restart
 
     def rewards(self, m, action):
         """Per-robot reward ``(B, N)`` from measurements ``m`` and normalised actions

@@ -136,6 +136,8 @@ class BatchedFormationEnv:
         self.action_space = spaces.Box(-1.0, 1.0, (B, N, 2), dtype=np.float32)
         self._obs = None  # the observations the next actions are chosen from
         self._start = None  # the first observation after an autoreset, see _first_observations
+        # one compiled pass per step (Simulation.transition); its steps stay below max_cycles
+        self._fused = self.sim.fused and self.max_cycles < simulation.FRAME_TABLE_LIMIT - 1
 
     # --- reset and step --------------------------------------------------------------------------
 
@@ -157,8 +159,10 @@ class BatchedFormationEnv:
         action = self._check_actions(actions)
         if self.action_fn is not None:
             action = self._check_actions(self.action_fn(self._obs, action), "action_fn(obs, a)")
-        checks.clip_unit(action)
         sim = self.sim
+        if self._fused:
+            return self._fused_step(action)
+        checks.clip_unit(action)
         events = sim.step(action * self.torque_limit)
         obs, m, rewards = sim.evaluate(action)
         terminated, truncated = sim.episode_end(m, self.max_cycles)
@@ -172,6 +176,22 @@ class BatchedFormationEnv:
             sim.reset(env_ids=ids)
             obs[ids] = self._first_observations(ids)  # obs is this step's own new array
         infos["final_obs"], infos["_final_obs"] = final, done
+        self._obs = obs
+        return obs, rewards, terminated, truncated, infos
+
+    def _fused_step(self, action):
+        """:meth:`step` by one compiled pass (``Simulation.transition``): the same numbers."""
+        (obs, m, rewards, terminated, truncated, end, info, events, rows,
+         ended) = self.sim.transition(action, self.max_cycles)
+        final = np.empty(self.num_envs, dtype=object)  # all None: Gymnasium 1.x's same-step form
+        if len(ended):  # views of rows: this step's own array
+            final[ended] = np.fromiter(rows[ended], dtype=object, count=len(ended))
+        infos = dict(pose=end[..., :3], velocity=end[..., 3:], zone=info[0], active_zone=info[1],
+                     leader=info[2], min_separation=m["min_separation"],
+                     collision=m["collision"], formation_error=m["formation_error"],
+                     task_led=m["task_led"], tracking_error=m["tracking_error"],
+                     episode_step=info[3], switch_events=events, final_obs=final,
+                     _final_obs=terminated | truncated)
         self._obs = obs
         return obs, rewards, terminated, truncated, infos
 
