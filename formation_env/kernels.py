@@ -356,7 +356,8 @@ def _exchange_switch(b, zone, time, leader, slots, active_zone, offset_start, of
     old, new = leader[b], specialist[zone]
     for i in range(N):
         prior_slots[b, i] = slots[b, i]
-        offset_start[b, i, 0], offset_start[b, i, 1] = offset_target[b, i, 0], offset_target[b, i, 1]
+        for k in range(2):
+            offset_start[b, i, k] = offset_target[b, i, k]
     prior_leader[b] = old
     switch_time[b] = time[b]
     active_zone[b] = zone
@@ -364,8 +365,8 @@ def _exchange_switch(b, zone, time, leader, slots, active_zone, offset_start, of
     slots[b, old], slots[b, new] = prior_slots[b, new], prior_slots[b, old]
     for i in range(N):
         k = slots[b, i]
-        offset_target[b, i, 0], offset_target[b, i, 1] = shape_offsets[zone, k, 0], shape_offsets[
-            zone, k, 1]
+        offset_target[b, i, 0], offset_target[b, i, 1] = (shape_offsets[zone, k, 0],
+                                                          shape_offsets[zone, k, 1])
 
 
 @_inner  # rare: a call, not inlined
@@ -404,7 +405,7 @@ def _make_step(parallel, formulas):
              prior_slots, specialist, shape_offsets, zone_flags, task_led_table,
              observation_high, obs_size, body_gap, reach, path_end, weights,
              terminate_on_collision, max_cycles, start_state, start_obs, start_slots,
-             start_offset_start, start_offset_target, start_prior_slots, start_ints):
+             start_offset_start, start_offset_target, start_prior_slots, start_ints, chunks):
         """:meth:`Simulation.transition`: for each environment in one pass, the actions clipped
         into [-1, 1] (in place) and scaled to torques, :func:`advance`, a zone switch
         (:func:`_exchange_switch`), :func:`evaluate`, the episode end
@@ -441,9 +442,7 @@ def _make_step(parallel, formulas):
         low = -observation_high
         no_rates = np.zeros((1, 1, 2))
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
-        threads = numba.get_num_threads()
-        chunks = min(B, 4 * threads) if parallel and threads > 1 else 1
-        size = -(-B // chunks)  # chunks of envs, one prange iteration each
+        size = -(-B // chunks) if parallel else B  # chunks of envs, one prange iteration each
         count = -(-B // size)
         advance_inputs = (state, memo, torque, time, steps, active_zone, mbar_v, mbar_w,
                           coriolis, viscous, coulomb, disturbance)
@@ -565,11 +564,9 @@ def evaluate(state, *args):
 
 def step(state, *args):
     """The compiled :meth:`Simulation.transition` (``_make_step``): one parallel region for a
-    large batch (its chunks from numba's thread count, read inside), else serial."""
-    if not _started:
-        threads()
-    parallel = not _forked and state.shape[0] * state.shape[1] >= PARALLEL_MIN_ROBOTS
-    return _STEP[parallel](state, *args)
+    large batch, else serial."""
+    chunks = _chunks(state)
+    return _STEP[chunks > 1](state, *args, chunks)
 
 
 # --- the paper's controller on observations (policies.ReferencePolicy) ---------------------------

@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import formation_env
 from benchmarks.bench import scaled_scenario
 from formation_env import control, formation, measures, ops, robot, zones
 from formation_env.scenario import load_scenario
@@ -446,3 +447,126 @@ def test_a_forked_child_steps_a_large_batch():
     out = subprocess.run([sys.executable, "-c", FORKED], capture_output=True, text=True,
                          cwd=ROOT, env=env, timeout=300, check=True).stdout
     assert out.strip() == "child exit 0"
+
+
+# --- the batched env's one-pass step (Simulation.transition, kernels.step) -----------------------
+
+FUSED_CASES = {
+    "paper": lambda: load_scenario("paper"),
+    "paper_disturbed (friction)": lambda: load_scenario("paper_disturbed"),
+    "six_robots (circle, switch margin)": lambda: load_scenario(
+        "six_robots", control={"reform": "exchange"}),
+    "substeps, torque disturbance": lambda: load_scenario(
+        "paper", substeps=3, disturbance={"torque_bias": [0.05, 0.1],
+                                          "torque_amplitude": [0.05, 0.1],
+                                          "torque_frequency": [0.2, 2.0]}),
+    "lemniscate": lambda: with_path("paper", dict(type="lemniscate", centre=[3.0, 0.0],
+                                                  size=6.0, rate=0.1)),
+    "paper variant (Coriolis)": lambda: load_scenario("paper", model={"variant": "paper"}),
+}
+
+
+def assert_same_batched_runs(scenario, num_envs, steps, max_cycles, seed=0, threads=None,
+                             noise=0.2):
+    """A numba BatchedFormationEnv (one compiled pass per step) against a numpy one: every
+    output, info, final observation and simulation array equal at every step.  Even envs
+    follow the paper's controller (with noise: they cross zones and switch leaders), odd ones
+    random torques (collisions end their episodes); ``max_cycles`` truncates the others."""
+    envs = [formation_env.BatchedFormationEnv(scenario, num_envs, max_cycles, backend=b)
+            for b in ("numpy", "numba")]
+    assert not envs[0]._fused and envs[1]._fused
+    obs = [e.reset(seed=seed)[0] for e in envs]
+    policy = formation_env.ReferencePolicy(scenario)
+    rng = np.random.default_rng(seed)
+    ends = switches = 0
+    for t in range(steps):
+        action = rng.uniform(-1.3, 1.3, (num_envs, envs[0].num_robots, 2))
+        action[::2] = policy.act(obs[0][::2]) + noise * action[::2]
+        if threads is not None:
+            numba.set_num_threads(threads[t % len(threads)])
+        out = [e.step(action) for e in envs]
+        obs = [o[0] for o in out]
+        for k, name in enumerate(("obs", "rewards", "terminated", "truncated")):
+            assert same_bits(out[0][k], out[1][k]), f"step {t}: {name} differs"
+        (*_, a), (*_, b) = out
+        assert list(a) == list(b)
+        for key in a:
+            if key == "final_obs":
+                assert [x is None for x in a[key]] == [x is None for x in b[key]]
+                assert all(same_bits(x, y) for x, y in zip(a[key], b[key]) if x is not None)
+            elif key == "switch_events":
+                assert a[key] == b[key], f"step {t}: switch events differ"
+            else:
+                assert same_bits(a[key], b[key]), f"step {t}: infos[{key!r}] differs"
+        sims = [e.sim for e in envs]
+        for name in ("state", "time", "steps", "current_zone", "active_zone", "leader", "slots",
+                     "offset_start", "offset_target", "switch_time", "_prior_leader",
+                     "disturbance", "reform_duration", "disturbance_estimate"):
+            assert same_bits(*(getattr(s, name) for s in sims)), f"step {t}: {name} differs"
+        for name in ("mbar_v", "mbar_w", "coriolis", "viscous", "coulomb"):
+            assert same_bits(*(getattr(s.plant, name) for s in sims)), f"step {t}: {name}"
+        assert [g.random() for g in sims[0].np_random] == [g.random() for g in sims[1].np_random]
+        ends += int(b["_final_obs"].sum())
+        switches += len(b["switch_events"])
+    return ends, switches
+
+
+@pytest.mark.parametrize("case", list(FUSED_CASES))
+def test_batched_one_pass_step_equals_numpy_bit_for_bit(case):
+    ends, switches = assert_same_batched_runs(FUSED_CASES[case](), 6, 400, max_cycles=330)
+    assert ends > 6 and switches > 0  # autoresets mid-batch and leader switches
+
+
+def test_batched_one_pass_step_on_threads():
+    """A batch the step runs in parallel, its thread count changed between steps (1, 2), and
+    the serial path: the numpy backend's bytes."""
+    assert ENVS * 3 >= kernels.PARALLEL_MIN_ROBOTS
+    threads = numba.get_num_threads()
+    try:
+        # the path starts 5 m on: formations cross into zone B within 100 steps
+        sc = load_scenario("paper", path={"start": [0.2, 0.0]})
+        ends, switches = assert_same_batched_runs(sc, ENVS, 100, max_cycles=90,
+                                                  threads=(1, 2))
+    finally:
+        numba.set_num_threads(threads)
+    assert ends > 100 and switches > 0
+
+
+def test_rules_the_one_pass_step_does_not_take_use_the_general_step():
+    for rules in ({"leader_rule": "nearest_capable"}, {"slot_assignment": "min_travel"},
+                    {"reform": "blend", "reform_time": 1.0}, {"reform": "planned"},
+                    {"safety": "cbf"}):
+        sc = load_scenario("paper", control=rules)
+        assert not formation_env.BatchedFormationEnv(sc, 2)._fused, rules
+    sc = load_scenario("paper", control={"leader_rule": "nearest_capable"})
+    assert_general = formation_env.BatchedFormationEnv(sc, 2)
+    with pytest.raises(ValueError, match="transition: needs Simulation.fused"):
+        assert_general.sim.transition(np.zeros((2, 3, 2)), 10)
+
+
+def test_compiled_draws_are_the_generators_own():
+    """``Simulation._uniforms``: one compiled call gives each generator's ``random(count)``
+    and advances it the same; a generator of another kind, or one shared by two environments,
+    takes the per-generator path (the same numbers)."""
+    from gymnasium.utils import seeding
+
+    sim = Simulation("paper", 5, backend="numba")
+    sim.np_random = [seeding.np_random(s)[0] for s in range(5)]
+    twins = [seeding.np_random(s)[0] for s in range(5)]
+    ids = np.array([4, 0, 2])
+    got = sim._uniforms(ids, [sim.np_random[b] for b in ids], 36)
+    assert sim._rng_table(ids, [sim.np_random[b] for b in ids]) is not None  # compiled
+    assert same_bits(got, np.stack([twins[b].random(36) for b in ids]))
+    assert [g.random() for g in sim.np_random] == [g.random() for g in twins]
+    for other in (np.random.Generator(np.random.MT19937(1)), sim.np_random[0]):
+        sim.np_random[3] = other
+        rngs = [sim.np_random[b] for b in (3, 1)]
+        assert sim._rng_table(np.array([3, 1]), rngs) is None  # per generator
+        expected = [copy_of(g).random(7) for g in rngs]
+        assert same_bits(sim._uniforms(np.array([3, 1]), rngs, 7), np.stack(expected))
+
+
+def copy_of(generator):
+    import copy
+
+    return copy.deepcopy(generator)
