@@ -88,6 +88,16 @@ def _zone_of(cx, cy, bounds):
     return -1
 
 
+@_inner
+def _weights(w):
+    """:class:`measures.RewardWeights` from its fields in an array (numba types a namedtuple
+    argument in Python, ~9 us a call; an array in C)."""
+    return measures.RewardWeights(w[0], w[1], w[2], w[3], w[4], w[5])
+
+
+assert len(measures.RewardWeights._fields) == 6  # the fields _weights reads
+
+
 # --- advance: Simulation.step --------------------------------------------------------------------
 
 
@@ -299,13 +309,14 @@ def _evaluate_envs(first, stop, inputs, constants, weights, outputs):
 def _make_evaluate(parallel, formulas):
     def evaluate(state, heading, frame_table, frame_rows, offsets, rate1, rate2, rate3,
                  has_rates, leader, active_zone, time, action, d, zone_flags, task_led_table,
-                 observation_high, obs_size, body_gap, reach, path_end, weights,
+                 observation_high, obs_size, body_gap, reach, path_end, weight_array,
                  terminate_on_collision, chunks):
         """:meth:`Simulation.snapshot`, ``observations``, ``measurements`` and ``rewards`` at
         once.  ``frame_table[frame_rows]``: the packed :class:`formation.PathFrame` rows
         ``(B, 10 | 13)`` (13 on a curved path: with the turn rates); ``offsets (B, N, 2)``
         and, if ``has_rates``, their rates ``rate1``, ``rate2``, ``rate3 (B, N, 2)``;
-        ``weights``: :class:`measures.RewardWeights`; ``terminate_on_collision``: whether a
+        ``weight_array``: :class:`measures.RewardWeights` as an array (:func:`_weights`);
+        ``terminate_on_collision``: whether a
         collision ends the episode (the crash penalty).  Returns the observations ``(B, N,
         obs_size)`` float32 (clipped), the rewards and the arrays of ``measurements``
         (``sim.MEASUREMENTS``)."""
@@ -334,6 +345,7 @@ def _make_evaluate(parallel, formulas):
         outputs = (obs, rewards, separations, min_separation, gaps, collision, robot_collision,
                    tracking, formation_error, intrusion, task_led, path_complete)
         for chunk in numba.prange(count):  # each with its own scratch memory
+            weights = _weights(weight_array)  # (here: parfors lose a namedtuple's class)
             _evaluate_envs(chunk * size, min(B, (chunk + 1) * size), inputs, constants, weights,
                            outputs)
         return outputs
@@ -403,7 +415,7 @@ def _make_step(parallel, formulas):
              wheel_radius, half_axle, d, dt, substeps, zone_bounds, switch_bounds, use_margin,
              frame_table, leader, slots, offset_start, offset_target, switch_time, prior_leader,
              prior_slots, specialist, shape_offsets, zone_flags, task_led_table,
-             observation_high, obs_size, body_gap, reach, path_end, weights,
+             observation_high, obs_size, body_gap, reach, path_end, weight_array,
              terminate_on_collision, max_cycles, start_state, start_obs, start_slots,
              start_offset_start, start_offset_target, start_prior_slots, start_ints, chunks):
         """:meth:`Simulation.transition`: for each environment in one pass, the actions clipped
@@ -460,6 +472,7 @@ def _make_step(parallel, formulas):
                  start_prior_slots, start_ints)
         for chunk in numba.prange(count):  # chunks of environments, each in the order of step
             first, stop = chunk * size, min(B, (chunk + 1) * size)
+            weights = _weights(weight_array)  # (here: parfors lose a namedtuple's class)
             for b in range(first, stop):
                 for i in range(N):
                     for k in range(2):  # checks.clip_unit, then the torque [N m]

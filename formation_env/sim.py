@@ -175,7 +175,7 @@ class Simulation:
         self._evaluate_constants = (
             self.d, self._zone_flags, self._task_led, self.observation_high, self.obs_size,
             2 * s.model.body_radius, self.gains.repulsion_range, self._path_end,
-            self._reward_weights, bool(s.terminate_on_collision))
+            np.array(self._reward_weights, dtype=float), bool(s.terminate_on_collision))
         self._step_constants = self._evaluate_constants[1:]  # (d is in _advance_constants)
         self._no_rates = np.zeros((1, 1, 2))
         self._heading = np.full((3, B, N), np.nan)  # kernels._cos_sin's memo
