@@ -102,6 +102,17 @@ def choose_backend(backend: str | None = None) -> str:
     return "numba" if backend != "numpy" and kernels is not None else "numpy"
 
 
+class Generators(list):
+    """:attr:`Simulation.np_random`: a list of one generator per environment that counts its
+    item assignments, so the compiled draws (``Simulation._rng_table``) see a change at once."""
+
+    version = 0
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        self.version += 1
+
+
 FRAME_TABLE_LIMIT = 1 << 20  # steps; beyond this the path is evaluated directly, not tabulated
 
 
@@ -225,12 +236,24 @@ class Simulation:
         self._restart = None  # the arrays of an environment just reset, see _restart_template
         self._rng_states = {}  # the generators' state addresses, see _rng_table
 
+    @property
+    def np_random(self) -> Generators:
+        """One ``numpy.random.Generator`` per environment (None until its first reset)."""
+        return self._np_random
+
+    @np_random.setter
+    def np_random(self, generators):
+        self._np_random = (generators if isinstance(generators, Generators)
+                           else Generators(generators))
+
     def __getstate__(self):
         state = dict(self.__dict__)
         state["_rng_states"] = {}  # addresses in this process's memory
         return state
 
     def __setstate__(self, state):
+        if "np_random" in state:  # pickled before np_random was a property
+            state["_np_random"] = Generators(state.pop("np_random"))
         self.__dict__.update(state)
         self._rng_states = {}
         if self.backend == "numba" and kernels is None:  # unpickled where numba is missing
@@ -341,43 +364,49 @@ class Simulation:
 
     def _uniforms(self, ids, rngs, count):
         """``(len(ids), count)``: ``rngs[k].random(count)`` of the generator of each
-        environment ``ids[k]``, drawn by one compiled call (``kernels.uniforms``: the same
-        numbers, the generators advanced the same) when numba is installed and every one of
-        them is a distinct PCG64 (gymnasium's), else one call per generator."""
-        table = self._rng_table(ids, rngs)
-        if table is None:
-            return np.stack([rng.random(count) for rng in rngs]) if rngs else np.empty((0, count))
-        addresses, next_double = table
-        return kernels.uniforms(next_double, addresses[ids], count)
+        environment ``ids[k]`` (``rngs``: theirs, or None for :attr:`np_random`'s), drawn by
+        one compiled call (``kernels.uniforms``: the same numbers, the generators advanced the
+        same) when numba is installed and each one is a distinct PCG64 (gymnasium's), else
+        one call per generator."""
+        table = self._rng_table()
+        if table is not None:
+            addresses = table[0][ids]
+            if addresses.all():
+                return kernels.uniforms(table[1], addresses, count)
+        rngs = self._generators(ids) if rngs is None else rngs
+        return np.stack([rng.random(count) for rng in rngs]) if rngs else np.empty((0, count))
 
-    def _rng_table(self, ids, rngs):
-        """The state addresses ``(B,)`` of the environments' generators and their
-        ``next_double``, rebuilt when ``np_random`` changed (None if a generator is missing, not
-        a PCG64 or shared by two environments, or numba is not there to compile)."""
+    def _rng_table(self):
+        """The state addresses ``(B,)`` of the environments' generators (0: none, not a PCG64,
+        or shared by two environments: drawn one by one) and their ``next_double``, rebuilt
+        when :attr:`np_random` changed; None without compiled code."""
         if kernels is None or kernels.numba.config.DISABLE_JIT:
             return None
-        cached = self._rng_states
-        if not cached or any(r is not cached["seen"][b] for b, r in zip(ids.tolist(), rngs)):
+        gens, cached = self._np_random, self._rng_states
+        if cached.get("key") != (id(gens), gens.version):
             cached.clear()
-            gens = list(self.np_random)
             addresses = np.zeros(self.num_envs, dtype=np.uintp)
-            if len({id(g) for g in gens}) == len(gens):  # distinct: drawn in any order
-                for b, g in enumerate(gens):
-                    bits = getattr(g, "bit_generator", None)
-                    if type(bits) is np.random.PCG64:
-                        addresses[b] = bits.ctypes.state_address
-                        cached.setdefault("next_double", bits.ctypes.next_double)
-            cached.update(seen=gens, addresses=addresses)  # seen: keeps the states alive
-        addresses = cached["addresses"]
-        if "next_double" not in cached or not addresses[ids].all():
+            count = {}
+            for g in gens:
+                count[id(g)] = count.get(id(g), 0) + 1
+            for b, g in enumerate(gens):
+                bits = getattr(g, "bit_generator", None)
+                if type(bits) is np.random.PCG64 and count[id(g)] == 1:
+                    addresses[b] = bits.ctypes.state_address
+                    cached.setdefault("next_double", bits.ctypes.next_double)
+            # the list and its generators kept: their states stay where the addresses point
+            cached.update(key=(id(gens), gens.version), gens=gens, seen=list(gens),
+                          addresses=addresses)
+        if "next_double" not in cached:
             return None
-        return addresses, cached["next_double"]
+        return cached["addresses"], cached["next_double"]
 
-    def _draw_disturbance(self, ids, rngs):
-        """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``,
-        whatever is enabled, so streams never shift."""
+    def _draw_disturbance(self, ids, rngs=None):
+        """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``
+        (None: :attr:`np_random`'s, each there already), whatever is enabled, so streams never
+        shift."""
         dist, n = self.scenario.disturbance, self.num_robots
-        u = self._uniforms(ids, rngs, n * 12).reshape(len(rngs), n, 12)  # (envs, N, 12)
+        u = self._uniforms(ids, rngs, n * 12).reshape(len(ids), n, 12)  # (envs, N, 12)
         if not self._disturbed:  # nothing to use: the plant stays nominal, the streams move on
             return
 
@@ -874,7 +903,7 @@ class Simulation:
                                   rows[2])
         ended = np.flatnonzero(terminated | truncated)
         if len(ended):
-            self._draw_disturbance(ended, self._generators(ended))
+            self._draw_disturbance(ended)
         return (obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards, terminated,
                 truncated, end, info, events, final, ended)
 

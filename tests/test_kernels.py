@@ -10,6 +10,7 @@ numba, and a fresh process must load the compiled step from numba's cache.
 """
 
 import os
+import pickle
 import subprocess
 import sys
 
@@ -547,7 +548,7 @@ def test_rules_the_one_pass_step_does_not_take_use_the_general_step():
 def test_compiled_draws_are_the_generators_own():
     """``Simulation._uniforms``: one compiled call gives each generator's ``random(count)``
     and advances it the same; a generator of another kind, or one shared by two environments,
-    takes the per-generator path (the same numbers)."""
+    takes the per-generator path (the same numbers); a pickled simulation draws the same."""
     from gymnasium.utils import seeding
 
     sim = Simulation("paper", 5, backend="numba")
@@ -555,15 +556,19 @@ def test_compiled_draws_are_the_generators_own():
     twins = [seeding.np_random(s)[0] for s in range(5)]
     ids = np.array([4, 0, 2])
     got = sim._uniforms(ids, [sim.np_random[b] for b in ids], 36)
-    assert sim._rng_table(ids, [sim.np_random[b] for b in ids]) is not None  # compiled
+    assert sim._rng_table()[0][ids].all()  # compiled
     assert same_bits(got, np.stack([twins[b].random(36) for b in ids]))
     assert [g.random() for g in sim.np_random] == [g.random() for g in twins]
     for other in (np.random.Generator(np.random.MT19937(1)), sim.np_random[0]):
         sim.np_random[3] = other
         rngs = [sim.np_random[b] for b in (3, 1)]
-        assert sim._rng_table(np.array([3, 1]), rngs) is None  # per generator
+        assert not sim._rng_table()[0][3]  # drawn per generator
         expected = [copy_of(g).random(7) for g in rngs]
         assert same_bits(sim._uniforms(np.array([3, 1]), rngs, 7), np.stack(expected))
+    sim.np_random[3] = seeding.np_random(9)[0]
+    clone = pickle.loads(pickle.dumps(sim))
+    assert type(clone.np_random).__name__ == "Generators" and clone._rng_table()[0].all()
+    assert same_bits(clone._uniforms(ids, None, 5), sim._uniforms(ids, None, 5))
 
 
 def copy_of(generator):
