@@ -417,7 +417,8 @@ def _make_step(parallel, formulas):
              prior_slots, specialist, shape_offsets, zone_flags, task_led_table,
              observation_high, obs_size, body_gap, reach, path_end, weight_array,
              terminate_on_collision, max_cycles, start_state, start_obs, start_slots,
-             start_offset_start, start_offset_target, start_prior_slots, start_ints, chunks):
+             start_offset_start, start_offset_target, start_prior_slots, start_ints,
+             next_double, rng_states, draws, chunks):
         """:meth:`Simulation.transition`: for each environment in one pass, the actions clipped
         into [-1, 1] (in place) and scaled to torques, :func:`advance`, a zone switch
         (:func:`_exchange_switch`), :func:`evaluate`, the episode end
@@ -428,8 +429,9 @@ def _make_step(parallel, formulas):
         int64 rows (``current_zone``, ``active_zone``, ``leader``, ``steps`` at the step's end,
         the zone left by a switch, -2 for none, and the old leader), the observations
         (restarted), rewards, ``terminated``, ``truncated``, the ended environments' last
-        observations ``final`` (rows of the others undefined) and the arrays of
-        ``measurements``."""
+        observations ``final`` and their next episode's ``draws`` uniforms from the generators
+        whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`)
+        ``drawn`` (rows of the others undefined), and the arrays of ``measurements``."""
         B, N = state.shape[0], state.shape[1]
         P = N * (N - 1) // 2
         memo = heading.reshape(3, B * N)
@@ -451,6 +453,7 @@ def _make_step(parallel, formulas):
         rewards = np.empty((B, N))
         terminated, truncated = np.empty(B, np.bool_), np.empty(B, np.bool_)
         info = np.empty((6, B), np.int64)
+        drawn = np.empty((B, draws))
         low = -observation_high
         no_rates = np.zeros((1, 1, 2))
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
@@ -501,9 +504,12 @@ def _make_step(parallel, formulas):
                     _restart(b, start, next_state, new_time, steps, switch_time, leader, slots,
                              active_zone, current, offset_start, offset_target, prior_leader,
                              prior_slots, obs, final)
+                    if rng_states[b]:  # the next episode's draws, as uniforms() makes them
+                        for k in range(draws):
+                            drawn[b, k] = next_double(rng_states[b])
         return (next_state, new_time, current, end_state, info, obs, rewards, terminated,
-                truncated, final, separations, min_separation, gaps, collision, robot_collision,
-                tracking, formation_error, intrusion, task_led, path_complete)
+                truncated, final, drawn, separations, min_separation, gaps, collision,
+                robot_collision, tracking, formation_error, intrusion, task_led, path_complete)
 
     return numba.njit(cache=True, nogil=True, parallel=parallel)(step)
 

@@ -102,6 +102,10 @@ def choose_backend(backend: str | None = None) -> str:
     return "numba" if backend != "numpy" and kernels is not None else "numpy"
 
 
+# a PCG64's next_double: transition() takes one even when it draws nothing compiled
+_NEXT_DOUBLE = None if kernels is None else np.random.PCG64(0).ctypes.next_double
+
+
 class Generators(list):
     """:attr:`Simulation.np_random`: a list of one generator per environment that counts its
     item assignments, so the compiled draws (``Simulation._rng_table``) see a change at once."""
@@ -235,6 +239,7 @@ class Simulation:
                       and not self.observe_disturbance)
         self._restart = None  # the arrays of an environment just reset, see _restart_template
         self._rng_states = {}  # the generators' state addresses, see _rng_table
+        self._no_rngs = np.zeros(B, dtype=np.uintp)  # transition without compiled draws
 
     @property
     def np_random(self) -> Generators:
@@ -401,12 +406,14 @@ class Simulation:
             return None
         return cached["addresses"], cached["next_double"]
 
-    def _draw_disturbance(self, ids, rngs=None):
+    def _draw_disturbance(self, ids, rngs=None, u=None):
         """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``
         (None: :attr:`np_random`'s, each there already), whatever is enabled, so streams never
-        shift."""
+        shift; ``u``: those draws, made already."""
         dist, n = self.scenario.disturbance, self.num_robots
-        u = self._uniforms(ids, rngs, n * 12).reshape(len(ids), n, 12)  # (envs, N, 12)
+        if u is None:
+            u = self._uniforms(ids, rngs, n * 12)
+        u = u.reshape(len(ids), n, 12)  # (envs, N, 12)
         if not self._disturbed:  # nothing to use: the plant stays nominal, the streams move on
             return
 
@@ -886,14 +893,18 @@ class Simulation:
                              "FRAME_TABLE_LIMIT steps; use step, evaluate and reset")
         table = self._frames_to(last)
         p, terms = self.plant, self._plant_terms
-        (state, time, current, end, info, obs, rewards, terminated, truncated, final,
+        rng_table = self._rng_table()
+        addresses, next_double = rng_table if rng_table is not None else (self._no_rngs,
+                                                                          _NEXT_DOUBLE)
+        (state, time, current, end, info, obs, rewards, terminated, truncated, final, drawn,
          *values) = kernels.step(
             self.state, self._heading, action, self.time, steps, self.active_zone, p.mbar_v,
             p.mbar_w, p.coriolis, p.viscous, p.coulomb, terms["coriolis_on"],
             terms["friction_on"], self.disturbance, *self._advance_constants, table,
             self.leader, self.slots, self.offset_start, self.offset_target, self.switch_time,
             self._prior_leader, self._prior_slots, self.specialist, self.shape_offsets,
-            *self._step_constants, max_cycles, *self._restart_template())
+            *self._step_constants, max_cycles, *self._restart_template(), next_double,
+            addresses, 12 * self.num_robots)
         self.state, self.time, self.current_zone = state, time, current
         envs = np.flatnonzero(info[4] != -2)
         events = []
@@ -903,7 +914,11 @@ class Simulation:
                                   rows[2])
         ended = np.flatnonzero(terminated | truncated)
         if len(ended):
-            self._draw_disturbance(ended)
+            u = drawn[ended]
+            missing = addresses[ended] == 0
+            if missing.any():  # drawn one by one
+                u[missing] = self._uniforms(ended[missing], None, u.shape[1])
+            self._draw_disturbance(ended, u=u)
         return (obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards, terminated,
                 truncated, end, info, events, final, ended)
 
