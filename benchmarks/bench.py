@@ -499,7 +499,10 @@ The default backend is `formation_env/kernels.py` (numba, the `fast` extra): `ad
 `Simulation.step` (clip, disturbance, RK4 with friction, angle wrap, formation centres and zone
 tests) and `evaluate` is `snapshot` + `observations` + `measurements` + `rewards`, each one
 compiled loop over environments and robots that calls the very same per-element functions,
-compiled.  So both backends run one source line per formula, in the same order of operations:
+compiled.  The batched env calls `step` instead, both in one pass per chunk of environments
+with the leader switches, episode ends and autoresets (`Simulation.transition`, for the
+exchange and specialist rules).  So both backends run one source line per formula, in the same
+order of operations:
 numba compiles without fastmath (IEEE arithmetic, no reassociation, no fused multiply-add), the
 elementary functions are those whose numpy and libm results agree bit for bit here (`sqrt`,
 `sin`, `cos`, `mod`; numpy's vectorised `tanh`, `exp`, `arctan2` and `power` differ from libm

@@ -6,7 +6,9 @@ numpy backend calls them on whole arrays, and the loops below call the very same
 one robot at a time, compiled by numba.  This module holds only what is not a formula: the
 loops, the memory layout, the memo of the headings' cosines and sines, and the sums over
 robots in the project's order (sequential, as ``ops.sequential_sum``).  One call integrates the
-batch (:func:`advance`) and one evaluates it (:func:`evaluate`).
+batch (:func:`advance`) and one evaluates it (:func:`evaluate`); the batched env's
+:func:`step` does both in one pass per chunk of environments, with the leader switches, episode
+ends and autoresets between them.
 
 The environments run in parallel over the cores (numba ``prange``) when the batch is large
 enough (:data:`PARALLEL_MIN_ROBOTS`); each environment's numbers are computed by one thread
@@ -46,7 +48,8 @@ _BLOCK = spec.NEIGHBOUR_SIZE
 _OWN_SIZE = spec.OWN_SIZE
 
 # below this many robots in a batch (B x N) the step runs on one thread: waking the others
-# (~10 us a call) costs more than it saves (the result is the same bits either way)
+# (~10 us a parallel region, one per step of the batched env) costs more than it saves on a
+# step of ~150 us or less (the result is the same bits either way)
 PARALLEL_MIN_ROBOTS = 1024
 
 _FORMULA_MODULES = (ops, robot, control, formation, zones, measures, spec)
