@@ -263,6 +263,7 @@ class Simulation:
         self._rng_states = {}
         if self.backend == "numba" and kernels is None:  # unpickled where numba is missing
             self.backend = "numpy"
+            self.fused = False
 
     # --- reset -----------------------------------------------------------------------------------
 
@@ -914,11 +915,14 @@ class Simulation:
                                   rows[2])
         ended = np.flatnonzero(terminated | truncated)
         if len(ended):
-            u = drawn[ended]
-            missing = addresses[ended] == 0
-            if missing.any():  # drawn one by one
-                u[missing] = self._uniforms(ended[missing], None, u.shape[1])
-            self._draw_disturbance(ended, u=u)
+            missing = addresses[ended] == 0  # drawn one by one
+            if self._disturbed:
+                u = drawn[ended]
+                if missing.any():
+                    u[missing] = self._uniforms(ended[missing], None, u.shape[1])
+                self._draw_disturbance(ended, u=u)
+            elif missing.any():  # nothing to use: the streams move on
+                self._uniforms(ended[missing], None, drawn.shape[1])
         return (obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards, terminated,
                 truncated, end, info, events, final, ended)
 

@@ -160,7 +160,7 @@ class BatchedFormationEnv:
         if self.action_fn is not None:
             action = self._check_actions(self.action_fn(self._obs, action), "action_fn(obs, a)")
         sim = self.sim
-        if self._fused:
+        if self._fused and sim.fused:
             return self._fused_step(action)
         checks.clip_unit(action)
         events = sim.step(action * self.torque_limit)

@@ -575,3 +575,30 @@ def copy_of(generator):
     import copy
 
     return copy.deepcopy(generator)
+
+
+@pytest.mark.parametrize("scenario", ["paper", "paper_disturbed"])
+def test_autoresets_with_generators_drawn_one_by_one(scenario):
+    """Generators the one-pass step cannot draw from (another kind; one shared by two envs)
+    are drawn one by one at its autoresets: the numpy backend's plant and streams."""
+    envs = [formation_env.BatchedFormationEnv(scenario, 4, max_cycles=15, backend=b)
+            for b in ("numpy", "numba")]
+    for env in envs:
+        env.reset(seed=0)
+        shared = np.random.Generator(np.random.PCG64(7))
+        env.sim.np_random[1] = np.random.Generator(np.random.MT19937(5))
+        env.sim.np_random[2] = env.sim.np_random[3] = shared
+    assert envs[1]._fused
+    rng = np.random.default_rng(1)
+    ends = 0
+    for t in range(40):
+        action = rng.uniform(-0.3, 0.3, (4, 3, 2))
+        out = [env.step(action) for env in envs]
+        ends += int(out[1][4]["_final_obs"].sum())
+        assert same_bits(out[0][0], out[1][0]), f"step {t}: observations differ"
+        for name in ("mbar_v", "viscous", "coulomb"):
+            assert same_bits(*(getattr(e.sim.plant, name) for e in envs)), (t, name)
+        assert same_bits(*(e.sim.disturbance for e in envs)), t
+    assert ends >= 8  # truncated after 15 steps: every env was reset twice at least
+    assert [g.random() for g in envs[0].sim.np_random] == [
+        g.random() for g in envs[1].sim.np_random]
