@@ -185,7 +185,7 @@ def _make_drive(formulas):
                     b, b + 1, (state, memo_flat, frame_table, steps, offsets, rate1, rate2, rate3,
                                leader, active_zone, time, action),
                     (has_rates, d, zone_flags, task_led_table, low, high, body_gap, reach, path_end,
-                     terminate_on_collision), weights, evaluate_outputs)
+                     terminate_on_collision), kernels._weights(weights), evaluate_outputs)
                 # the segment's statistics (LeaderSelectVecEnv._drive's Python loop)
                 fe, sep = formation_error[b], min_separation[b]
                 gap = safe - sep
