@@ -5,7 +5,9 @@
 # so it gets .venv-benchmarl (BENCHMARL_VENV to put it elsewhere).  The CPU build of torch goes
 # in first; BenchMARL itself is installed without its dependencies because it lists torchvision
 # and av, which it does not import for this use and whose PyPI builds need another torch
-# (torchvision 0.29 pulls torch 2.14, a CUDA build).
+# (torchvision 0.29 pulls torch 2.14, a CUDA build).  Tianshou 2.1 goes in the same venv (its
+# requirements sit next to these pins; in the main venv it would add pandas and h5py to the dev
+# install), for tests/test_tianshou.py.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -14,16 +16,19 @@ start=$(date +%s)
 [ -x "$VENV/bin/python" ] || { echo "+ python3 -m venv $VENV"; python3 -m venv "$VENV"; }
 PY="$VENV/bin/python"
 PIP=("$PY" -m pip install -q --disable-pip-version-check)
-echo "+ pip install torch==2.13.0, torchrl==0.11.1 tensordict==0.11.0 hydra-core, benchmarl==1.5.2 --no-deps, -e ."
+echo "+ pip install torch==2.13.0, torchrl==0.11.1 tensordict==0.11.0 hydra-core, benchmarl==1.5.2 --no-deps, tianshou==2.1.0, -e ."
 "${PIP[@]}" torch==2.13.0
 "${PIP[@]}" torchrl==0.11.1 tensordict==0.11.0 hydra-core tqdm pytest scipy
 "${PIP[@]}" --no-deps benchmarl==1.5.2
+"${PIP[@]}" tianshou==2.1.0
 "${PIP[@]}" -e .
 "$PY" - <<'PY'
-import benchmarl, tensordict, torch, torchrl
+import benchmarl, tensordict, tianshou, torch, torchrl
 print(f"benchmarl {benchmarl.__version__}, torchrl {torchrl.__version__}, "
-      f"tensordict {tensordict.__version__}, torch {torch.__version__}")
+      f"tensordict {tensordict.__version__}, tianshou {tianshou.__version__}, "
+      f"torch {torch.__version__}")
 PY
-echo "+ $PY -m pytest tests/test_benchmarl.py tests/test_torchrl.py -q"
-timeout 900 "$PY" -m pytest tests/test_benchmarl.py tests/test_torchrl.py -q -p no:cacheprovider
+echo "+ $PY -m pytest tests/test_benchmarl.py tests/test_torchrl.py tests/test_tianshou.py -q"
+timeout 900 "$PY" -m pytest tests/test_benchmarl.py tests/test_torchrl.py tests/test_tianshou.py -q \
+    -p no:cacheprovider
 echo "benchmarl CI: $(( $(date +%s) - start )) s"

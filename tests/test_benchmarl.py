@@ -1,6 +1,8 @@
 """BenchMARL trains on the env through formation_env.integrations.benchmarl (MAPPO, IPPO, MASAC;
 from scratch and as a residual), and the baseline script's evaluation is run_control_episode's.
-Runs in the BenchMARL venv (.ci/benchmarl.sh); skipped where BenchMARL is not installed."""
+The training tests run in the BenchMARL venv (.ci/benchmarl.sh) and are skipped where BenchMARL
+is not installed; the evaluation loop's own tests (the reference rows, the dealt start slots)
+run everywhere."""
 
 from __future__ import annotations
 
@@ -9,16 +11,22 @@ import warnings
 import numpy as np
 import pytest
 
-pytest.importorskip("benchmarl")
+import formation_env
+from formation_env import extras
+from formation_env.policies import ReferencePolicy
+from training import benchmarl_baselines
 
-import torch  # noqa: E402
-from benchmarl.algorithms import IppoConfig, MappoConfig, MasacConfig  # noqa: E402
-from benchmarl.experiment import Experiment  # noqa: E402
-from benchmarl.models.mlp import MlpConfig  # noqa: E402
+if extras.available("benchmarl"):
+    import torch
+    from benchmarl.algorithms import IppoConfig, MappoConfig, MasacConfig
+    from benchmarl.experiment import Experiment
+    from benchmarl.models.mlp import MlpConfig
 
-import formation_env  # noqa: E402
-from formation_env.integrations.benchmarl import FormationTask, experiment_config  # noqa: E402
-from training import benchmarl_baselines  # noqa: E402
+    from formation_env.integrations.benchmarl import FormationTask, experiment_config
+else:
+    MappoConfig = IppoConfig = MasacConfig = None
+needs_benchmarl = pytest.mark.skipif(not extras.available("benchmarl"),
+                                     reason="benchmarl is not installed (.ci/benchmarl.sh)")
 
 warnings.filterwarnings("ignore")
 FRAMES = 120
@@ -40,6 +48,7 @@ def _experiment(tmp_path, algorithm, **task):
                       critic_model_config=small, seed=0, config=cfg)
 
 
+@needs_benchmarl
 @pytest.mark.parametrize("algorithm", [MappoConfig, IppoConfig, MasacConfig],
                          ids=["mappo", "ippo", "masac"])
 def test_algorithms_train_on_the_task(tmp_path, algorithm):
@@ -53,6 +62,7 @@ def test_algorithms_train_on_the_task(tmp_path, algorithm):
     assert exp.group_map == {"robot": ["robot_0", "robot_1", "robot_2"]}
 
 
+@needs_benchmarl
 def test_residual_task_and_the_lockstep_evaluation(tmp_path):
     exp = _experiment(tmp_path, MappoConfig, residual=True)
     exp.run()
@@ -103,6 +113,7 @@ def test_residual_task_and_the_lockstep_evaluation(tmp_path):
             assert row[k] == pytest.approx(ref[k], rel=1e-6), k
 
 
+@needs_benchmarl
 def test_task_config_is_checked():
     with pytest.raises(ValueError, match="unknown config keys"):
         FormationTask.from_scenario("paper", residul=True)
@@ -126,3 +137,68 @@ def test_table_statistics(tmp_path):
     assert lines[2].startswith("| mappo | - | 0.00 ± 0.00 |")
     # all 10 pairs +50 in return: exact two-sided p = 2 / 2**10; formation error equal
     assert lines[2].endswith("| - | 0.002 (better) |")
+
+
+def test_reference_rows_are_evaluate_py_rows():
+    """``benchmarl_baselines.py reference`` (the lockstep loop of ParallelEnvs) gives
+    ``training/evaluate.py``'s figures for the reference (its batched rollout) on the same
+    seeds."""
+    pytest.importorskip("stable_baselines3")  # training/evaluate.py's own imports
+    from training import evaluate
+
+    scenario = "paper_disturbed"
+    policy = ReferencePolicy(formation_env.parallel_env(scenario))
+    rows = benchmarl_baselines.run_lockstep(policy.act, scenario, 3, 10_000, max_cycles=40)
+    sc = formation_env.load_scenario(scenario)
+    ref = evaluate.control_rows(sc, evaluate.make_control_policy("reference", "reference", sc),
+                                range(10_000, 10_003), max_cycles=40)
+    assert [r["seed"] for r in rows] == [r["seed"] for r in ref] == [10_000, 10_001, 10_002]
+    for row, want in zip(rows, ref):
+        assert row["steps"] == want["steps"] == 40
+        for k in ("formation_error", "tracking_error", "min_separation", "return"):
+            assert row[k] == pytest.approx(want[k], rel=1e-9, abs=1e-12), k
+    assert len({r["return"] for r in rows}) == 3  # paper_disturbed: each seed its own episode
+
+
+def test_dealt_start_slots_make_six_robots_episodes_differ():
+    """six_robots has no random start or disturbance: undealt, every seed gives the same
+    episode; dealt (``--deal-robots``), each seed's robots start in the slots
+    :func:`dealt_order` gives, and the episodes differ (just after the first zone switch, at step
+    243 of seeds 10000..10002, rewards from step 245: before it the formation is the same
+    whoever holds which slot)."""
+    policy = ReferencePolicy(formation_env.parallel_env("six_robots"))
+    plain = benchmarl_baselines.run_lockstep(policy.act, "six_robots", 3, 10_000, max_cycles=260)
+    assert len({r["return"] for r in plain}) == 1
+    dealt = benchmarl_baselines.run_lockstep(policy.act, "six_robots", 3, 10_000, max_cycles=260,
+                                             deal_robots=True)
+    assert len({r["return"] for r in dealt}) == 3
+    orders = [r["robot_order"] for r in dealt]
+    assert orders == [benchmarl_baselines.dealt_order(s, 6).tolist() for s in (10_000, 10_001,
+                                                                               10_002)]
+    assert all(sorted(o) == list(range(6)) for o in orders) and len(set(map(tuple, orders))) == 3
+    # the same start poses as a reset with that robot_order
+    env = formation_env.parallel_env("six_robots")
+    env.reset(seed=10_001, options={"robot_order": orders[1]})
+    base = formation_env.parallel_env("six_robots")
+    base.reset(seed=10_001)
+    np.testing.assert_array_equal(env.sim.state[0, orders[1], :3], base.sim.state[0, :, :3])
+
+
+@needs_benchmarl
+def test_task_deals_robots_at_every_reset():
+    """``FormationTask(deal_robots=True)``: the env under TorchRL deals the robots anew at each
+    reset, from the seeded generator (``[seed, 13]``, as the evaluation draws)."""
+    from formation_env.integrations.benchmarl import make_parallel_env
+
+    env = make_parallel_env(dict(scenario="six_robots", deal_robots=True))
+    base = env.unwrapped
+    starts = []
+    for seed in (5, None, None, 5):
+        env.reset(seed=seed)
+        starts.append(base.sim.state[0, :, :3].copy())
+    assert not np.array_equal(starts[0], starts[1])
+    assert not np.array_equal(starts[1], starts[2])
+    np.testing.assert_array_equal(starts[0], starts[3])  # the same seed, the same deal
+    plain = formation_env.parallel_env("six_robots")
+    plain.reset(seed=5, options={"robot_order": benchmarl_baselines.dealt_order(5, 6)})
+    np.testing.assert_array_equal(starts[0], plain.sim.state[0, :, :3])

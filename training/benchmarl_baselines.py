@@ -51,7 +51,8 @@ def train(args) -> None:
     logs = Path(args.logs) / out.name  # BenchMARL's own folder (CSV logs, a config pickle)
     logs.mkdir(parents=True, exist_ok=True)
     algorithm = {"mappo": MappoConfig, "ippo": IppoConfig}[args.algorithm].get_from_yaml()
-    task = FormationTask.from_scenario(args.scenario, residual=args.residual)
+    task = FormationTask.from_scenario(args.scenario, residual=args.residual,
+                                       deal_robots=args.deal_robots)
     cfg = experiment_config(max_n_frames=args.frames, evaluation=False,
                             on_policy_collected_frames_per_batch=args.batch,
                             on_policy_n_minibatch_iters=args.minibatch_iters,
@@ -77,40 +78,67 @@ def train(args) -> None:
           f"mean return {np.mean([r['return'] for r in rows]):.1f}")
 
 
-def evaluate_policy(policy, task_config, episodes, seed, max_cycles=None) -> list[dict]:
+def dealt_order(seed: int, num_robots: int) -> np.ndarray:
+    """The start-slot deal of evaluation episode ``seed`` (``--deal-robots``): a permutation drawn
+    from the seed apart from the env's own stream, as ``benchmarks/safety_eval.py`` draws it."""
+    return np.random.default_rng([seed, 13]).permutation(num_robots)
+
+
+def evaluate_policy(policy, task_config, episodes, seed, max_cycles=None, deal_robots=None
+                    ) -> list[dict]:
     """The BenchMARL policy, deterministic, on the plain env (full infos): one env per seed,
     stepped in lockstep so that each step is one policy call for all of them.  Per episode the
     figures of ``training/evaluate.py``'s rows (formation and tracking error, minimum
-    separation, return), computed the same way."""
+    separation, return), computed the same way.  ``deal_robots`` (default: the task's): each
+    episode's robots dealt to start slots by :func:`dealt_order`."""
     import torch
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    def act(x):
+        x = torch.as_tensor(x)
+        td = TensorDict({"robot": TensorDict({"observation": x}, batch_size=x.shape[:2])},
+                        batch_size=x.shape[:1])
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            return policy(td)["robot", "action"].numpy()
+
+    if deal_robots is None:
+        deal_robots = bool(task_config.get("deal_robots", False))
+    return run_lockstep(act, task_config["scenario"], episodes, seed, max_cycles,
+                        residual=task_config["residual"] and task_config, deal_robots=deal_robots)
+
+
+def run_lockstep(act, scenario, episodes, seed, max_cycles=None, residual=None,
+                 deal_robots=False) -> list[dict]:
+    """Episodes ``seed .. seed + episodes - 1`` of ``act`` (observations ``(E, N, obs_dim)`` ->
+    actions ``(E, N, 2)``) on one plain ParallelEnv per seed, stepped in lockstep; ``residual``:
+    a task config whose ``residual_scale`` / ``residual_features`` wrap each env in
+    :class:`formation_env.wrappers.ResidualParallelEnv`."""
     import formation_env
     from formation_env.wrappers import ResidualParallelEnv
 
     def make():
-        env = formation_env.parallel_env(task_config["scenario"], max_cycles=max_cycles)
-        if task_config["residual"]:
-            env = ResidualParallelEnv(env, scale=task_config["residual_scale"],
-                                      features=task_config["residual_features"].split(","))
+        env = formation_env.parallel_env(scenario, max_cycles=max_cycles)
+        if residual:
+            env = ResidualParallelEnv(env, scale=residual["residual_scale"],
+                                      features=residual["residual_features"].split(","))
         return env
 
     seeds = list(range(seed, seed + episodes))
     envs = [make() for _ in seeds]
     names = envs[0].possible_agents
-    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+
+    def options(s):
+        return {"robot_order": dealt_order(s, len(names))} if deal_robots else None
+
+    obs = [env.reset(seed=s, options=options(s))[0] for env, s in zip(envs, seeds)]
     acc = [dict(fe=[], te=[], ms=[], col=0, ret=0.0) for _ in seeds]
     active = list(range(len(envs)))
     while active:
-        x = torch.as_tensor(np.stack([[obs[i][a] for a in names] for i in active]))
-        td = TensorDict({"robot": TensorDict({"observation": x}, batch_size=x.shape[:2])},
-                        batch_size=x.shape[:1])
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            act = policy(td)["robot", "action"].numpy()
+        act_rows = act(np.stack([[obs[i][a] for a in names] for i in active]))
         still = []
         for row, i in enumerate(active):
-            o, rewards, _, _, infos = envs[i].step(dict(zip(names, act[row])))
+            o, rewards, _, _, infos = envs[i].step(dict(zip(names, act_rows[row])))
             obs[i], a, first = o, acc[i], infos[names[0]]
             a["fe"].append(first["formation_error"])
             a["te"].append(np.mean([infos[n]["tracking_error"] for n in names]))
@@ -122,8 +150,28 @@ def evaluate_policy(policy, task_config, episodes, seed, max_cycles=None) -> lis
         active = still
     return [dict(seed=s, formation_error=float(np.mean(a["fe"])),
                  tracking_error=float(np.mean(a["te"])), min_separation=float(np.min(a["ms"])),
-                 collisions=int(a["col"]), steps=len(a["fe"]), **{"return": a["ret"]})
+                 collisions=int(a["col"]), steps=len(a["fe"]), **{"return": a["ret"]},
+                 **({"robot_order": dealt_order(s, len(names)).tolist()} if deal_robots else {}))
             for s, a in zip(seeds, acc)]
+
+
+def reference(args) -> None:
+    """The paper's controller (``ReferencePolicy``) through the same lockstep loop."""
+    import formation_env
+    from formation_env.policies import ReferencePolicy
+
+    policy = ReferencePolicy(formation_env.parallel_env(args.scenario))
+    start = time.perf_counter()
+    rows = run_lockstep(policy.act, args.scenario, args.episodes, args.eval_seed,
+                        deal_robots=args.deal_robots)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(dict(
+        policy="reference", scenario=args.scenario, episodes=args.episodes, seed=args.eval_seed,
+        eval_seconds=time.perf_counter() - start, settings=vars(args),
+        episodes_detail={"reference": rows}), indent=1))
+    print(f"reference on {args.scenario}: mean return "
+          f"{np.mean([r['return'] for r in rows]):.1f}")
 
 
 # --- the table -----------------------------------------------------------------------------------
@@ -225,11 +273,22 @@ def main(argv=None) -> int:
     t.add_argument("--eval-seed", type=int, default=10_000)
     t.add_argument("--out", required=True, help="results.json and policy.pt go here")
     t.add_argument("--logs", default="runs/benchmarl", help="BenchMARL's experiment folders")
+    r = sub.add_parser("reference", help="the paper's controller, the same evaluation")
+    r.add_argument("--scenario", default="paper_disturbed")
+    r.add_argument("--episodes", type=int, default=100)
+    r.add_argument("--eval-seed", type=int, default=10_000)
+    r.add_argument("--out", required=True)
+    for q in (t, r):
+        q.add_argument("--deal-robots", action="store_true",
+                       help="deal the robots to random start slots at every reset (training) "
+                            "and per evaluation seed (reset option robot_order)")
     s = sub.add_parser("table")
     s.add_argument("directory")
     args = p.parse_args(argv)
     if args.command == "train":
         train(args)
+    elif args.command == "reference":
+        reference(args)
     else:
         print(table(args.directory))
     return 0

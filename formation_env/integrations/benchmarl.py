@@ -30,6 +30,8 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 
+import numpy as np
+
 import formation_env
 
 try:
@@ -44,7 +46,7 @@ except ImportError as exc:  # one line naming what to install instead of a deep 
 
 DEFAULTS = dict(scenario="paper", max_cycles=None, residual=False, residual_scale=0.3,
                 residual_features="reference,disturbance,integral", overrides={},
-                info_keys=())
+                info_keys=(), deal_robots=False)
 
 
 class _InfoKeys(BaseParallelWrapper):
@@ -70,6 +72,26 @@ class _InfoKeys(BaseParallelWrapper):
         return self.env.state()
 
 
+class _DealRobots(BaseParallelWrapper):
+    """Each reset deals the robots to random start slots (the reset option ``robot_order``),
+    drawn from a generator seeded by the first seeded reset (then by the previous draws), so
+    that a scenario without random start poses or disturbances (``six_robots``) still gives
+    different episodes."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self._rng = np.random.default_rng([seed, 13])
+        order = self._rng.permutation(len(self.env.possible_agents))
+        return self.env.reset(seed=seed, options={**(options or {}), "robot_order": order})
+
+    def state(self):
+        return self.env.state()
+
+
 def make_parallel_env(config: dict):
     """The PettingZoo env a :class:`FormationTask` with ``config`` wraps (numeric infos)."""
     cfg = {**DEFAULTS, **config}
@@ -80,6 +102,8 @@ def make_parallel_env(config: dict):
 
         features = [f for f in str(cfg["residual_features"]).split(",") if f]
         env = ResidualParallelEnv(env, scale=cfg["residual_scale"], features=features)
+    if cfg["deal_robots"]:
+        env = _DealRobots(env)
     return _InfoKeys(env, cfg["info_keys"])
 
 
@@ -89,7 +113,8 @@ class FormationTask(TaskClass):
     ``residual_scale``, ``residual_features`` (comma-separated), ``overrides`` (scenario
     overrides, e.g. ``{"terminate_on_collision": False}``), ``info_keys`` (the infos passed
     on, default none: they cost TorchRL time at every step and training reads none; e.g.
-    ``("formation_error", "collision")`` to log them)."""
+    ``("formation_error", "collision")`` to log them), ``deal_robots`` (bool: every reset deals
+    the robots to random start slots, the reset option ``robot_order``)."""
 
     @classmethod
     def from_scenario(cls, scenario="paper", **config) -> FormationTask:
