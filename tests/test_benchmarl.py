@@ -135,8 +135,22 @@ def test_table_statistics(tmp_path):
     lines = [line for line in table.splitlines() if line.startswith("| ")]
     assert lines[1].startswith("| reference | - | 1.00 ± 0.00 |")
     assert lines[2].startswith("| mappo | - | 0.00 ± 0.00 |")
-    # all 10 pairs +50 in return: exact two-sided p = 2 / 2**10; formation error equal
-    assert lines[2].endswith("| - | 0.002 (better) |")
+    # all 10 pairs +50 in return: exact two-sided p = 2 / 2**10; formation error equal; all 10
+    # pairs one completion fewer
+    assert lines[2].endswith("| 0.002 (worse) | - | 0.002 (better) |")
+    # rows dealt from other start slots than the reference's are refused
+    rows = json.loads((tmp_path / "mappo" / "results.json").read_text())
+    rows["episodes_detail"]["mappo"][3]["robot_order"] = [2, 0, 1]
+    (tmp_path / "mappo" / "results.json").write_text(json.dumps(rows))
+    with pytest.raises(ValueError, match=r"seeds \[3\] started from other robot orders"):
+        benchmarl_baselines.table(tmp_path)
+    # a 0/1 figure whose median difference is 0: the direction is that of the unequal pairs
+    from scipy import stats
+
+    p = f"{stats.wilcoxon([1] * 20, [1] * 17 + [0] * 3).pvalue:.2g}"
+    assert benchmarl_baselines.wilcoxon([1] * 20, [1] * 17 + [0] * 3) == f"{p} (better)"
+    assert benchmarl_baselines.wilcoxon([1] * 17 + [0] * 3, [1] * 20) == f"{p} (worse)"
+    assert benchmarl_baselines.wilcoxon([1, 0, 1], [1, 0, 1]) == "-"
 
 
 def test_reference_rows_are_evaluate_py_rows():

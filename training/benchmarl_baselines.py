@@ -62,13 +62,15 @@ def train(args) -> None:
                             critic_model_config=MlpConfig.get_from_yaml(), seed=args.seed,
                             config=cfg)
     start = time.perf_counter()
-    experiment.run()
+    if args.frames > 0:  # --frames 0: the policy as initialised, evaluated untrained
+        experiment.run()
     train_s = time.perf_counter() - start
     policy = experiment.policy
     torch.save(policy.state_dict(), out / "policy.pt")
     start = time.perf_counter()
     rows = evaluate_policy(policy, task.config, args.episodes, args.eval_seed)
-    name = f"{args.algorithm}{'_residual' if args.residual else ''}"
+    name = (f"{args.algorithm}{'_residual' if args.residual else ''}"
+            f"{'_untrained' if args.frames == 0 else ''}")
     (out / "results.json").write_text(json.dumps(dict(
         policy=name, scenario=args.scenario, episodes=args.episodes, seed=args.eval_seed,
         frames=int(experiment.total_frames), train_seconds=train_s,
@@ -194,13 +196,15 @@ def interval(x) -> tuple[float, float]:
 
 def wilcoxon(x, y, higher_is_better=True) -> str:
     """Two-sided paired Wilcoxon signed-rank p-value of ``x - y`` and whether ``x`` is better
-    or worse than ``y`` by the median difference; '-' if all pairs are equal."""
+    or worse than ``y`` by the median of the non-zero differences (the pairs the test ranks; for
+    a 0/1 figure such as ``completed``, the sign of the majority); '-' if all pairs are
+    equal."""
     from scipy import stats
 
     d = np.asarray(x, float) - np.asarray(y, float)
     if np.all(d == 0):
         return "-"
-    better = (np.median(d) > 0) == higher_is_better
+    better = (np.median(d[d != 0]) > 0) == higher_is_better
     return f"{stats.wilcoxon(x, y).pvalue:.2g} ({'better' if better else 'worse'})"
 
 
@@ -228,9 +232,9 @@ def table(directory) -> str:
                   f"signed-rank test against the reference (same seeds); ranked by completed, "
                   f"then return", "",
                   "| policy | frames (train s) | completed | formation error [m] | "
-                  "tracking error [m] | min separation [m] | return | p (formation error) | "
-                  "p (return) |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "tracking error [m] | min separation [m] | return | p (completed) | "
+                  "p (formation error) | p (return) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         means = {name: (np.mean([completed(r, max_steps) for r in rows.values()]),
                         np.mean([r["return"] for r in rows.values()]))
                  for name, (rows, _) in policies.items()}
@@ -240,6 +244,11 @@ def table(directory) -> str:
             if missing:
                 raise ValueError(f"{name} on {scenario}: no episodes for seeds {missing[:5]}")
             r = [rows[s] for s in seeds]
+            dealt = [s for s in seeds if rows[s].get("robot_order")
+                     != ref_rows[s].get("robot_order")]
+            if dealt:
+                raise ValueError(f"{name} on {scenario}: seeds {dealt[:5]} started from other "
+                                 f"robot orders than the reference's (--deal-robots on both)")
             cells = []
             for k in METRICS:
                 x = ([completed(row, max_steps) for row in r] if k == "completed"
@@ -247,7 +256,9 @@ def table(directory) -> str:
                 m, h = interval(x)
                 digits = 2 if k in ("completed", "return") else 3
                 cells.append(f"{m:.{digits}f} ± {h:.{digits}f}")
-            tests = ["", ""] if name == "reference" else [
+            tests = ["", "", ""] if name == "reference" else [
+                wilcoxon([completed(row, max_steps) for row in r],
+                         [completed(ref_rows[s], max_steps) for s in seeds]),
                 wilcoxon([row["formation_error"] for row in r],
                          [ref_rows[s]["formation_error"] for s in seeds], higher_is_better=False),
                 wilcoxon([row["return"] for row in r], [ref_rows[s]["return"] for s in seeds])]
@@ -265,7 +276,7 @@ def main(argv=None) -> int:
     t.add_argument("--algorithm", choices=("mappo", "ippo"), default="mappo")
     t.add_argument("--scenario", default="paper_disturbed")
     t.add_argument("--residual", action="store_true")
-    t.add_argument("--frames", type=int, default=36_000)
+    t.add_argument("--frames", type=int, default=36_000, help="0: evaluate the initial policy")
     t.add_argument("--batch", type=int, default=6000, help="frames collected per iteration")
     t.add_argument("--minibatch-iters", type=int, default=10)
     t.add_argument("--seed", type=int, default=0)
