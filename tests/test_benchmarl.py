@@ -216,3 +216,13 @@ def test_task_deals_robots_at_every_reset():
     plain = formation_env.parallel_env("six_robots")
     plain.reset(seed=5, options={"robot_order": benchmarl_baselines.dealt_order(5, 6)})
     np.testing.assert_array_equal(starts[0], plain.sim.state[0, :, :3])
+
+
+def test_reference_refuses_the_barrier_filter(tmp_path):
+    """control.safety = "cbf" filters with each env's own state, which one policy over the
+    lockstep envs does not have: refused, naming the option."""
+    path = tmp_path / "cbf.toml"
+    path.write_text('extends = "paper"\n[control]\nsafety = "cbf"\n')
+    with pytest.raises(ValueError, match="--scenario: .*control.safety = 'cbf'"):
+        benchmarl_baselines.main(["reference", "--scenario", str(path), "--episodes", "1",
+                                  "--out", str(tmp_path / "out")])

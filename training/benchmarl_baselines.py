@@ -4,7 +4,9 @@
     python training/benchmarl_baselines.py train --algorithm mappo --scenario paper_disturbed \\
         --frames 36000 --out docs/data/benchmarl/mappo_paper_disturbed
     python training/benchmarl_baselines.py train --algorithm ippo --scenario six_robots \\
-        --residual --out docs/data/benchmarl/ippo_residual_six_robots
+        --residual --deal-robots --out docs/data/benchmarl/ippo_residual_six_robots
+    python training/benchmarl_baselines.py reference --scenario six_robots --deal-robots \\
+        --out docs/data/benchmarl/reference_six_robots
     python training/benchmarl_baselines.py table docs/data/benchmarl    # docs/results.md's table
 
 ``train`` runs a BenchMARL experiment (:mod:`formation_env.integrations.benchmarl`, default
@@ -13,8 +15,11 @@ hyper-parameters from BenchMARL's YAML except the frame budget and ``on_policy_n
 ``weights_only=True``) and evaluates the deterministic policy on ``--episodes`` episodes with
 seeds ``--eval-seed ...`` of the plain scenario (training envs are seeded 0..9 and then draw
 their episodes from their own generators, so the evaluation episodes are held out), writing
-``results.json`` with one row per episode in ``training/evaluate.py``'s format.  The reference
-controller's rows come from ``training/evaluate.py reference`` with the same seeds.  ``table``
+``results.json`` with one row per episode in ``training/evaluate.py``'s format.  ``reference``
+runs the paper's controller through the same loop on the same seeds (its rows equal
+``training/evaluate.py reference``'s).  ``--deal-robots`` deals the robots to random start slots
+(the reset option ``robot_order``): per evaluation seed by :func:`dealt_order`, and at every
+training reset; for ``six_robots``, which has no random start or disturbance.  ``table``
 reads every ``results.json`` under a directory and prints the comparison with 95% intervals
 and paired Wilcoxon signed-rank tests against the reference (pairs: the same seed).
 """
@@ -162,7 +167,11 @@ def reference(args) -> None:
     import formation_env
     from formation_env.policies import ReferencePolicy
 
-    policy = ReferencePolicy(formation_env.parallel_env(args.scenario))
+    env = formation_env.parallel_env(args.scenario)
+    if env.scenario.control.safety == "cbf":
+        raise ValueError(f"--scenario: {args.scenario!r} has control.safety = 'cbf', whose filter "
+                         f"needs each env's own state; this lockstep loop supports the others")
+    policy = ReferencePolicy(env)
     start = time.perf_counter()
     rows = run_lockstep(policy.act, args.scenario, args.episodes, args.eval_seed,
                         deal_robots=args.deal_robots)
