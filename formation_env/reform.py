@@ -29,6 +29,7 @@ formula :func:`planned_axis`) every step, which both backends consume
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import NamedTuple
 
 import numpy as np
@@ -275,6 +276,21 @@ def _pattern_windows(start, target, speed=None, bounds=None):
     return np.concatenate([fixed, x_first[None], y_first[None]])
 
 
+def _curve(start, target, windows, tau, base, turn):
+    """The duration-free part of :func:`reference_profile`: the axle-midpoint curve ``c0``,
+    the frame's own velocity there (``rigid``), the progress rates ``(s1, s2, s3)`` in ``tau``
+    and the moves ``gap``; the curve's rates are ``rigid + s1 gap / T``, ``s2 gap / T^2`` and
+    ``s3 gap / T^3``."""
+    s, s1, s2, s3 = axis_profile(tau[..., None], windows)
+    gap = target - start
+    c0 = start + s * gap
+    rigid = base + 0.0 * c0
+    if turn is not None:
+        w = np.asarray(turn, dtype=float)[..., None]
+        rigid = np.stack([base[..., 0] - w * c0[..., 1], base[..., 1] + w * c0[..., 0]], -1)
+    return c0, rigid, (s1, s2, s3), gap
+
+
 def reference_profile(start, target, windows, T, base, d, tau, turn=None):
     """The planned references in the formation frame for windows ``(..., N, 2, 2)`` and
     durations ``T (..., N)``, at fractions ``tau (G, ..., N)`` of each robot's duration: the
@@ -285,54 +301,69 @@ def reference_profile(start, target, windows, T, base, d, tau, turn=None):
     b_y + w x)``; the planned rates add to that (the rotation's acceleration terms are left
     out: the torque bound has margin for them).  Offsets are relative to the moving frame."""
     Tn = np.maximum(T, 1e-9)[..., None]
-    s, s1, s2, s3 = axis_profile(tau[..., None], windows)
-    gap = target - start
-    c0 = start + s * gap
-    rigid = base + 0.0 * c0
-    if turn is not None:
-        w = np.asarray(turn, dtype=float)[..., None]
-        rigid = np.stack([base[..., 0] - w * c0[..., 1], base[..., 1] + w * c0[..., 0]], -1)
+    c0, rigid, (s1, s2, s3), gap = _curve(start, target, windows, tau, base, turn)
     c1 = rigid + s1 * gap / Tn
     c2, c3 = s2 * gap / Tn**2, s3 * gap / Tn**3
     return formation.unicycle_reference(c0, c1, c2, c3, d), c0, rigid
 
 
-def _feasible(refs, rigid, bounds: Bounds, nominal):
-    """Whether references ``(G, ..., N)`` keep every bound at every grid instant (the heading
-    against the frame's own direction of motion there, ``rigid``): ``(..., N)``."""
-    v, w, dv, dw = (refs.rates[..., k] for k in range(4))
-    frame = np.arctan2(rigid[..., 1], rigid[..., 0])
-    heading = np.abs(np.angle(np.exp(1j * (refs.pose[..., 2] - frame))))
+def _reference_points(start, target, windows, T, base, d, tau, turn=None):
+    """``(point, c0)``: the reference points ``pose[..., :2]`` of :func:`reference_profile`
+    (the same numbers) and the axle-midpoint curve, without the rates."""
+    Tn = np.maximum(T, 1e-9)[..., None]
+    c0, rigid, (s1, _, _), gap = _curve(start, target, windows, tau, base, turn)
+    c1 = rigid + s1 * gap / Tn
+    cos, sin = formation.unit_tangent(c1[..., 0], c1[..., 1])
+    return np.stack(formation.reference_point(c0[..., 0], c0[..., 1], cos, sin, d), -1), c0
+
+
+def _feasible(rigid, frame, rates, T, bounds, nominal):
+    """Whether the references of durations ``T (P, M, 1)`` keep every bound at every grid
+    instant (the heading against the frame's own direction of motion there, ``frame``): ``(P,
+    M, 1)``.  ``rigid, frame`` and the duration-free ``rates = (s1 gap, s2 gap, s3 gap)`` over
+    ``(G, P, M, 1)`` (:func:`_curve`); ``bounds`` with per-robot fields ``(M, 1)``.  The
+    cheap bounds are checked first, the heading only where they hold (the same booleans)."""
+    Tn = np.maximum(T, 1e-9)[..., None]
+    g1, g2, g3 = rates
+    c1 = rigid + g1 / Tn
+    c2, c3 = g2 / Tn**2, g3 / Tn**3
+    v, w, dv, dw = formation.reference_rates(c1[..., 0], c1[..., 1], c2[..., 0], c2[..., 1],
+                                             c3[..., 0], c3[..., 1])
     torque = control.feedback_linearizing_torque(dv, dw, w, nominal)
-    ok = ((v >= bounds.v_min) & (v <= bounds.v_max) & (heading <= bounds.max_heading)
-          & (np.abs(w) <= bounds.max_turn_rate)
-          & (np.abs(torque).max(-1) <= bounds.max_torque))
-    return ok.all(0)
+    ok = ((v >= bounds.v_min) & (v <= bounds.v_max) & (np.abs(w) <= bounds.max_turn_rate)
+          & (np.abs(torque).max(-1) <= bounds.max_torque)).all(0)
+    rows = np.flatnonzero(ok.ravel())  # (p, m) whose other bounds hold: their headings
+    if len(rows):
+        G = c1.shape[0]
+        pose = np.arctan2(c1[..., 1], c1[..., 0]).reshape(G, -1)[:, rows]
+        heading = np.abs(np.angle(np.exp(1j * (pose - frame.reshape(G, -1)[:, rows]))))
+        ok.ravel()[rows] = (heading <= bounds.max_heading).all(0)
+    return ok
 
 
-def _separation(refs, c0):
+def _separation(points, c0):
     """Least distance over ``(G, ..., N)`` between any two robots' points on the segment from
-    the axle midpoint (``c0``) to the reference point (at 0, 1/4, ..., 1 of the way): the
-    reference points, the bodies' centres and the points the barrier filter keeps apart."""
+    the axle midpoint (``c0``) to the reference point (``points``, at 0, 1/4, ..., 1 of the
+    way): the reference points, the bodies' centres and the points the barrier filter keeps
+    apart.  (The square root after the least square: the same number, sqrt being rounded
+    correctly and monotone.)"""
     n = c0.shape[-2]
     i, j = np.triu_indices(n, 1)
     if len(i) == 0:
         return np.full(c0.shape[1:-2], np.inf)
-    ahead = refs.pose[..., :2] - c0
-    dist = [np.sqrt(((p[..., i, :] - p[..., j, :]) ** 2).sum(-1)).min(-1).min(0)
-            for p in (c0 + f * ahead for f in (0.0, 0.25, 0.5, 0.75, 1.0))]
-    return np.minimum.reduce(dist)
+    least = np.inf
+    for f in SEGMENT:
+        gap2 = 0.0
+        for q in (0, 1):
+            x = c0[..., q] + f * (points[..., q] - c0[..., q])
+            gap2 = gap2 + (x[..., i] - x[..., j]) ** 2
+        least = np.minimum(least, gap2.min(-1).min(0))
+    return np.sqrt(least)
 
 
 SEGMENT = (0.0, 0.25, 0.5, 0.75, 1.0)  # points from the axle midpoint to the reference point
 DELAYS = np.array([0.0, 0.125, 0.25, 0.375, 0.5, 0.75, 1.0])  # fractions of the longest move
-
-
-def _segment_points(refs, c0):
-    """``(5, G, ..., N, 2)``: each robot's points on the segment from its axle midpoint
-    (``c0``) to its reference point, at :data:`SEGMENT` of the way."""
-    ahead = refs.pose[..., :2] - c0
-    return np.stack([c0 + f * ahead for f in SEGMENT])
+_STAGGER_CHUNK = 360  # robots x rows per batch of stagger's arrays (memory ~ 15 MB)
 
 
 def stagger(start, target, windows, move, base, d, clearance, turn=None, samples=97):
@@ -342,36 +373,77 @@ def stagger(start, target, windows, move, base, d, clearance, turn=None, samples
     (fractions of the longest move) at which its segment points keep ``clearance`` from those
     of every robot placed before it (and of the robots that stay), else after the delay that
     keeps them farthest apart.  One environment: ``start, target (N, 2)``, ``windows (N, 2,
-    2)``, ``base (N, 2)``, ``turn`` a number or None.  Returns each robot's delay ``(N,)``."""
-    n = len(move)
-    longest = move.max()
-    delay = np.zeros(n)
-    if longest <= 0.0 or n < 2:
-        return delay
-    candidates = DELAYS * longest  # (K,)
-    t = np.linspace(0.0, longest + candidates[-1], samples)  # one time grid for every timing
-    frac = np.clip((t[:, None, None] - candidates[None, :, None])
-                   / np.maximum(move, 1e-9)[None, None], 0.0, 1.0)  # (G, K, N)
+    2)``, ``base (N, 2)``, ``turn`` a number or None.  Returns each robot's delay ``(N,)``
+    (:func:`stagger_batch` of one row)."""
+    turn = None if turn is None else np.asarray(turn, dtype=float).reshape(1)
+    return stagger_batch(start[None], target[None], windows[None], move[None], base[None], d,
+                         clearance, turn, samples)[0]
+
+
+def stagger_batch(start, target, windows, move, base, d, clearance, turn=None, samples=97):
+    """:func:`stagger` of ``R`` independent rows at once: ``start, target, base (R, N, 2)``,
+    ``windows (R, N, 2, 2)``, ``move (R, N)``, ``turn (R,)`` or None; delays ``(R, N)``.
+    Every row's numbers are those of the row alone (elementwise formulas and exact
+    reductions; the square root after the least square, sqrt being monotone)."""
+    R, n = move.shape
+    delay = np.zeros((R, n))
+    longest = move.max(-1) if n else np.zeros(R)
+    live = np.flatnonzero(longest > 0.0) if n >= 2 else np.zeros(0, int)
+    step = max(1, _STAGGER_CHUNK // max(n, 1))
+    for k in range(0, len(live), step):
+        rows = live[k:k + step]
+        delay[rows] = _stagger_rows(start[rows], target[rows], windows[rows], move[rows],
+                                    base[rows], d, clearance,
+                                    None if turn is None else turn[rows], samples)
+    return delay
+
+
+def _stagger_rows(start, target, windows, move, base, d, clearance, turn, samples):
+    """:func:`stagger_batch` of rows whose longest move is positive, ``n >= 2``."""
+    R, n = move.shape
+    longest = move.max(-1)  # (R,)
+    candidates = DELAYS * longest[:, None]  # (R, K)
+    stop = longest + candidates[:, -1]
+    # one time grid for every timing: np.linspace(0, stop, samples) of each row, term by term
+    t = np.arange(samples, dtype=float)[:, None] * (stop / (samples - 1))  # (G, R)
+    t[-1] = stop
+    frac = np.clip((t[:, None, :, None] - candidates.T[None, :, :, None])
+                   / np.maximum(move, 1e-9), 0.0, 1.0)  # (G, K, R, N)
     frac = np.where(move > 0.0, frac, 1.0)
-    refs, c0, _ = reference_profile(start, target, windows, move, base, d, frac, turn)
-    points = _segment_points(refs, c0)  # (5, G, K, N, 2)
-    order = np.argsort(-move, kind="stable")
-    chosen = np.full(n, -1)
-    chosen[move <= 0.0] = 0  # robots that stay are placed from the start
-    for i in order:
-        if move[i] <= 0.0:
+    point, c0 = _reference_points(start, target, windows, move, base, d, frac, turn)
+    # each robot's segment points per axis, (R, N, K, 5 G): a robot at a delay is one row of
+    # points, and two robots' least distance is the least over a row
+    xy = []
+    for q in (0, 1):
+        c, ahead = c0[..., q], point[..., q] - c0[..., q]
+        xy.append(np.stack([c + f * ahead for f in SEGMENT], 1)  # (G, 5, K, R, N)
+                  .transpose(3, 4, 2, 1, 0).reshape(R, n, len(DELAYS), -1))
+    order = np.argsort(-move, axis=-1, kind="stable")
+    chosen = np.where(move <= 0.0, 0, -1)  # robots that stay are placed from the start
+    every = np.arange(R)
+    for r in range(n):
+        i = order[:, r]
+        moving = move[every, i] > 0.0
+        placed = chosen >= 0  # (R, N)
+        some = placed.any(-1)
+        chosen[every[moving & ~some], i[moving & ~some]] = 0
+        act = np.flatnonzero(moving & some)
+        if len(act) == 0:
             continue
-        placed = np.flatnonzero(chosen >= 0)
-        if len(placed) == 0:
-            chosen[i] = 0
-            continue
-        mine = points[:, :, :, i]  # (5, G, K, 2)
-        theirs = points[:, :, chosen[placed], placed]  # (5, G, M, 2)
-        gap = np.sqrt(((mine[:, :, :, None] - theirs[:, :, None]) ** 2).sum(-1))
-        least = gap.min((0, 1, 3))  # (K,)
-        clear = np.flatnonzero(least >= clearance)
-        chosen[i] = clear[0] if len(clear) else int(np.argmax(least))
-    return candidates[chosen]
+        # the placed robots of each row, padded with its first (a repeat leaves a least alone)
+        count = placed[act].sum(-1)
+        rank = np.argsort(~placed[act], axis=-1, kind="stable")[:, :count.max()]  # (A, M)
+        rank = np.where(np.arange(rank.shape[1]) < count[:, None], rank, rank[:, :1])
+        at = chosen[act[:, None], rank]  # their delays
+        gap2 = 0.0
+        for x in xy:
+            mine = x[act, i[act]][:, None]  # (A, 1, K, S)
+            theirs = x[act[:, None], rank, at][:, :, None]  # (A, M, 1, S)
+            gap2 = gap2 + (mine - theirs) ** 2
+        least = np.sqrt(gap2.min((1, 3)))  # (A, K)
+        clear = least >= clearance
+        chosen[act, i[act]] = np.where(clear.any(-1), clear.argmax(-1), least.argmax(-1))
+    return np.take_along_axis(candidates, chosen, -1)
 
 
 class Plan(NamedTuple):
@@ -390,6 +462,13 @@ class Plan(NamedTuple):
 
 GRID = np.linspace(0.0, 1.0, 97)
 DURATIONS = 0.5 * 1.03 ** np.arange(180)  # s, candidate durations: 0.5 .. about 100
+MEMO_SIZE = 4096  # distinct cases (rows) whose plans :func:`plan` keeps
+_memo: OrderedDict = OrderedDict()
+
+
+def clear_memo():
+    """Forget the plans :func:`plan` keeps."""
+    _memo.clear()
 
 
 def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
@@ -399,35 +478,91 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     :data:`BALANCED`, every robot's shortest feasible duration, taken as it is, synchronised
     to the group's longest, or staggered (:func:`stagger`); then the candidate chosen by
     clearance and total duration (module docstring).  Robots that do not move have duration 0
-    and impose no bound."""
+    and impose no bound.
+
+    Each row is planned on its own (its plan does not depend on the other rows), so the plans
+    of the last :data:`MEMO_SIZE` distinct rows are kept, keyed on the exact bytes of every
+    input of the row, and a row seen before is not planned again (the same numbers)."""
     start, target = np.asarray(start, float), np.asarray(target, float)
+    base = np.asarray(base, float)
+    E, N = start.shape[:2]
+    scalars = (bounds.max_heading, bounds.max_torque, bounds.clearance, bounds.min_clearance)
+    if any(np.ndim(x) for x in scalars):  # per-row clearances: rows would depend on others
+        return _plan(start, target, base, bounds, nominal, d, turn)
+    row = [start, target, np.broadcast_to(base, (E, N, 2))]
+    row += [np.broadcast_to(np.asarray(f, float), (E, N))
+            for f in (bounds.v_min, bounds.v_max, bounds.max_turn_rate)]
+    if turn is not None:
+        row.append(np.broadcast_to(np.asarray(turn, float), (E,))[:, None])
+    common = b"".join(np.asarray(x, float).tobytes() for x in (
+        *scalars, d, -1.0 if turn is None else 1.0, N, *nominal))
+    keys = [common + b"".join(np.ascontiguousarray(a[e]).tobytes() for a in row)
+            for e in range(E)]
+    new = list({k: e for e, k in enumerate(keys) if k not in _memo}.values())  # each once
+    if new:
+        sub = np.array(new)
+        fields = list(bounds)
+        for q in (0, 1, 3):  # v_min, v_max, max_turn_rate: the rows' own
+            fields[q] = np.broadcast_to(np.asarray(fields[q], float), (E, N))[sub]
+        part = _plan(start[sub], target[sub], np.broadcast_to(base, (E, N, 2))[sub],
+                     Bounds(*fields), nominal, d,
+                     None if turn is None else np.broadcast_to(turn, (E,))[sub])
+        for q, e in enumerate(new):
+            _memo[keys[e]] = tuple(np.array(a[q]) for a in part)
+            while len(_memo) > MEMO_SIZE:
+                _memo.popitem(last=False)
+    for k in keys:
+        _memo.move_to_end(k)
+    rows = [_memo[k] for k in keys]
+    if not rows:
+        return _plan(start, target, base, bounds, nominal, d, turn)
+    return Plan(*(np.stack([r[q] for r in rows]) for q in range(4)))
+
+
+def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
+    """:func:`plan` without the memo."""
     E, N = start.shape[:2]
     speed = np.sqrt((base ** 2).sum(-1))  # (E, N)
     windows = _pattern_windows(start, target, speed, bounds)  # (P, E, N, 2, 2)
     P = len(windows)
     moves = np.abs(target - start).max(-1) > 0.0  # (E, N)
     # each robot's shortest feasible duration: bisection on the duration grid (every bound is
-    # monotone in the duration: all rates shrink as it grows)
-    lo = np.full((P, E, N), -1)  # infeasible (or below the grid)
-    hi = np.full((P, E, N), len(DURATIONS) - 1)  # feasible, or the longest duration
-    tau = GRID[:, None, None, None]
-    while (hi - lo > 1).any():
-        mid = (lo + hi) // 2
-        refs, _, rigid = reference_profile(start, target, windows,
-                                           DURATIONS[np.maximum(mid, 0)], base, d, tau, turn)
-        ok = _feasible(refs, rigid, bounds, nominal)  # (P, E, N)
-        search = hi - lo > 1
-        hi = np.where(search & ok, mid, hi)
-        lo = np.where(search & ~ok, mid, lo)
-    own = np.where(moves, DURATIONS[hi], 0.0)
+    # monotone in the duration: all rates shrink as it grows); robots on their own (M of them
+    # move), the duration-free parts of the references computed once
+    m = np.flatnonzero(moves.ravel())
+    hi = np.full((P, len(m), 1), len(DURATIONS) - 1)  # feasible, or the longest duration
+    if len(m):
+        def robots(a, shape=()):  # per robot, (E, N) + shape -> (M, 1) + shape
+            a = np.broadcast_to(np.asarray(a, float), (E, N) + shape)
+            return a.reshape((E * N, 1) + shape)[m]
+        per = Bounds(robots(bounds.v_min), robots(bounds.v_max), bounds.max_heading,
+                     robots(bounds.max_turn_rate), bounds.max_torque, bounds.clearance,
+                     bounds.min_clearance)
+        c0, rigid, (s1, s2, s3), gap = _curve(  # each moving robot as a row of one (M, 1)
+            robots(start, (2,)), robots(target, (2,)),
+            windows.reshape(P, E * N, 1, 2, 2)[:, m], GRID[:, None, None, None],
+            robots(base, (2,)),
+            None if turn is None else robots(np.asarray(turn, float)[:, None])[:, 0])
+        frame = np.arctan2(rigid[..., 1], rigid[..., 0])  # (G, P, M)
+        rates = (s1 * gap, s2 * gap, s3 * gap)
+        lo = np.full((P, len(m), 1), -1)  # infeasible (or below the grid)
+        while (hi - lo > 1).any():
+            mid = (lo + hi) // 2
+            ok = _feasible(rigid, frame, rates, DURATIONS[np.maximum(mid, 0)], per, nominal)
+            search = hi - lo > 1
+            hi = np.where(search & ok, mid, hi)
+            lo = np.where(search & ~ok, mid, lo)
+    own = np.zeros((P, E * N))
+    own[:, m] = DURATIONS[hi[..., 0]]
+    own = own.reshape(P, E, N)
     synced = np.where(moves, own.max(-1, keepdims=True), 0.0)
     # each pattern with the robots' starts staggered (prioritised planning in time)
     clearance = float(np.min(bounds.clearance))
-    delay = np.zeros((P, E, N))
-    for p in range(P):
-        for e in range(E):
-            delay[p, e] = stagger(start[e], target[e], windows[p, e], own[p, e], base[e], d,
-                                  clearance, None if turn is None else turn[e])
+    e = np.repeat(np.arange(E)[None], P, 0).ravel()
+    delay = stagger_batch(start[e], target[e], windows.reshape(P * E, N, 2, 2),
+                          own.reshape(P * E, N), np.broadcast_to(base, (E, N, 2))[e], d,
+                          clearance, None if turn is None else np.asarray(turn, float)[e])
+    delay = delay.reshape(P, E, N)
     staggered = np.where(moves, own + delay, 0.0)
     lag = np.where(moves, delay / np.maximum(staggered, 1e-12), 0.0)[..., None, None]
     scale = np.where(moves, own / np.maximum(staggered, 1e-12), 1.0)[..., None, None]
@@ -437,9 +572,9 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     # every robot on one time grid over the longest duration
     t = GRID[:, None, None, None] * total[..., None]
     frac = np.where(duration > 0.0, t / np.maximum(duration, 1e-9), 1.0)
-    refs, c0, _ = reference_profile(start, target, windows, duration, base, d,
-                                    np.minimum(frac, 1.0), turn)
-    separation = _separation(refs, c0)  # (3P, E)
+    points, c0 = _reference_points(start, target, windows, duration, base, d,
+                                   np.minimum(frac, 1.0), turn)
+    separation = _separation(points, c0)  # (3P, E)
     clear = separation >= bounds.clearance
     near = separation >= bounds.min_clearance
     # clear plans by total duration; then the plans that keep min_clearance, by duration;

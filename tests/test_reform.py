@@ -2,10 +2,13 @@
 planned references over randomly drawn switches, the keys' validation, and the paper's literal
 exchange still giving the Fig. 5 numbers of docs/reproduction.md."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from formation_env import formation, reform
+from formation_env.robot import Plant
 from formation_env.scenario import load_scenario
 from formation_env.sim import Simulation
 
@@ -296,3 +299,82 @@ def test_six_robots_dealt_at_random_keep_the_per_switch_targets():
     assert m["max_swing_deg"] <= 41.0  # 40.5: the plan's 40-degree bound, tracked
     assert m["peak_ref_speed_ratio"] <= 1.81 and m["loops"] == 0
     assert m["min_body_gap"] >= 0.35 and m["barrier_min"] >= 0.85  # 0.91: the filter need not act
+
+
+PLANS = Path(__file__).parent / "data" / "reform_plans.npz"
+
+
+def recorded_plans():
+    """The planner's inputs and outputs recorded before its vectorised rewrite (commit
+    7ce8c5c's ``reform.plan``): the switches of six_robots (robots dealt at random, the
+    specialist and nearest_capable rules, and LeaderSelectVecEnv under random leaders), paper,
+    crowded_10 and crowded_20 (benchmarks.safety_eval), four generated missions with
+    reform = "planned", and random switches of 2-7 robots (straight and turning, some from part
+    way).  Yields ``(args, want)`` per recorded call (the rows that call planned together)."""
+    data = np.load(PLANS)
+    for group in sorted({k.split("_")[0] for k in data.files}):
+        f = {k[len(group) + 1:]: data[k] for k in data.files if k.startswith(group + "_")}
+        for call in np.unique(f["call"]):
+            rows = np.flatnonzero(f["call"] == call)
+            heading, torque, clearance, least = f["scalars"][rows[0]]
+            bounds = reform.Bounds(f["v_min"][rows], f["v_max"][rows], heading,
+                                   f["max_turn_rate"][rows], torque, clearance, least)
+            turn = None if np.isnan(f["turn"][rows]).all() else f["turn"][rows]
+            args = (f["start"][rows], f["target"][rows], f["base"][rows], bounds,
+                    Plant(*f["nominal"][rows[0]]), f["d"][rows[0]], turn)
+            yield args, reform.Plan(*(f[k][rows] for k in reform.Plan._fields))
+
+
+def assert_same_bits(got, want):
+    for name, a, b in zip(reform.Plan._fields, got, want):
+        a = np.asarray(a)
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        assert a.tobytes() == b.tobytes(), (name, np.abs(a - b).max())
+
+
+def test_plans_are_bit_for_bit_those_recorded_before_the_rewrite():
+    """docs/safety.md's tables were measured on this planner: every recorded case gives the
+    same durations, windows, separations and choices to the last bit, planned afresh and again
+    from the memo."""
+    cases = list(recorded_plans())
+    assert len(cases) >= 60 and sum(len(a[0]) for a, _ in cases) >= 200
+    assert {a[0].shape[1] for a, _ in cases} >= {2, 3, 6, 10, 20}
+    assert any(a[6] is None for a, _ in cases) and any(
+        a[6] is not None and np.abs(a[6]).max() > 0 for a, _ in cases)
+    chosen = np.concatenate([w.pattern for _, w in cases])
+    kinds = chosen // (len(reform.PATTERNS) + len(reform.BALANCED))
+    assert np.unique(kinds).tolist() == [0, 1, 2]  # own durations, synced, staggered
+    reform.clear_memo()
+    for args, want in cases:
+        assert_same_bits(reform.plan(*args), want)
+    for args, want in cases:  # now every row from the memo
+        assert_same_bits(reform.plan(*args), want)
+
+
+def test_each_row_is_planned_as_if_alone(monkeypatch):
+    """A row's plan does not depend on the others (what makes the memo exact): rows planned one
+    at a time, all of a kind in one batch in another order, and through a memo too small to
+    keep them all give the recorded bits."""
+    cases = [c for c in recorded_plans() if c[0][0].shape[1] <= 10]
+    for args, want in cases[::3]:
+        for e in range(len(args[0])):
+            one = [a[e:e + 1] for a in args[:3]] + [reform.Bounds(*(
+                f[e:e + 1] if np.ndim(f) else f for f in args[3]))] + list(args[4:6])
+            one.append(None if args[6] is None else args[6][e:e + 1])
+            assert_same_bits(reform._plan(*one), [w[e:e + 1] for w in want])
+    sixes = [c for c in cases if c[0][0].shape[1] == 6 and c[0][6] is not None][:12]
+    cat = [np.concatenate([a[q] for a, _ in sixes]) for q in (0, 1, 2, 6)]
+    bounds = reform.Bounds(*(np.concatenate([a[3][q] for a, _ in sixes]) if q in (0, 1, 3)
+                             else sixes[0][0][3][q] for q in range(7)))
+    want = [np.concatenate([w[q] for _, w in sixes]) for q in range(4)]
+    order = np.random.default_rng(0).permutation(len(cat[0]))
+    got = reform._plan(cat[0][order], cat[1][order], cat[2][order], reform.Bounds(*(
+        f[order] if np.ndim(f) else f for f in bounds)), sixes[0][0][4], sixes[0][0][5],
+        cat[3][order])
+    assert_same_bits(got, [w[order] for w in want])
+    monkeypatch.setattr(reform, "MEMO_SIZE", 5)
+    reform.clear_memo()
+    for args, want in sixes:
+        assert_same_bits(reform.plan(*args), want)
+        assert len(reform._memo) <= 5
+    reform.clear_memo()
