@@ -399,7 +399,8 @@ def stagger_batch(start, target, windows, move, base, d, clearance, turn=None, s
 
 
 def _stagger_rows(start, target, windows, move, base, d, clearance, turn, samples):
-    """:func:`stagger_batch` of rows whose longest move is positive, ``n >= 2``."""
+    """:func:`stagger_batch` of rows whose longest move is positive, ``n >= 2``.  Each robot's
+    points at the other delays are computed only when it does not keep clear at no delay."""
     R, n = move.shape
     longest = move.max(-1)  # (R,)
     candidates = DELAYS * longest[:, None]  # (R, K)
@@ -407,20 +408,34 @@ def _stagger_rows(start, target, windows, move, base, d, clearance, turn, sample
     # one time grid for every timing: np.linspace(0, stop, samples) of each row, term by term
     t = np.arange(samples, dtype=float)[:, None] * (stop / (samples - 1))  # (G, R)
     t[-1] = stop
-    frac = np.clip((t[:, None, :, None] - candidates.T[None, :, :, None])
-                   / np.maximum(move, 1e-9), 0.0, 1.0)  # (G, K, R, N)
-    frac = np.where(move > 0.0, frac, 1.0)
-    point, c0 = _reference_points(start, target, windows, move, base, d, frac, turn)
-    # each robot's segment points per axis, (R, N, K, 5 G): a robot at a delay is one row of
-    # points, and two robots' least distance is the least over a row
-    xy = []
-    for q in (0, 1):
-        c, ahead = c0[..., q], point[..., q] - c0[..., q]
-        xy.append(np.stack([c + f * ahead for f in SEGMENT], 1)  # (G, 5, K, R, N)
-                  .transpose(3, 4, 2, 1, 0).reshape(R, n, len(DELAYS), -1))
+    turn = None if turn is None else np.asarray(turn, dtype=float)
+
+    def points(rows, robots, delays):
+        """Segment points per axis ``(A, len(delays), 5 G)`` of robots ``robots`` of rows
+        ``rows`` starting after ``candidates[rows, delays]``: a robot at a delay is one row of
+        points, two robots' least distance the least over a row."""
+        m = move[rows, robots]
+        frac = np.clip((t[:, None, rows] - candidates[rows][:, delays].T[None])
+                       / np.maximum(m, 1e-9), 0.0, 1.0)  # (G, D, A)
+        frac = np.where(m > 0.0, frac, 1.0)[..., None]  # each robot a row of one
+        point, c0 = _reference_points(
+            start[rows, robots][:, None], target[rows, robots][:, None],
+            windows[rows, robots][:, None], m[:, None], base[rows, robots][:, None], d, frac,
+            None if turn is None else turn[rows])
+        out = []
+        for q in (0, 1):
+            c, ahead = c0[..., 0, q], point[..., 0, q] - c0[..., 0, q]  # (G, D, A)
+            out.append(np.stack([c + f * ahead for f in SEGMENT], 1)  # (G, 5, D, A)
+                       .transpose(3, 2, 1, 0).reshape(len(rows), len(delays), -1))
+        return out
+
+    every = np.arange(R)
+    first = [x.reshape(R, n, -1) for x in points(np.repeat(every, n), np.tile(np.arange(n), R),
+                                                  [0])]  # (R, N, 5 G): at no delay
+    held = [x.copy() for x in first]  # each placed robot's points at its delay
+    later = np.arange(1, len(DELAYS))
     order = np.argsort(-move, axis=-1, kind="stable")
     chosen = np.where(move <= 0.0, 0, -1)  # robots that stay are placed from the start
-    every = np.arange(R)
     for r in range(n):
         i = order[:, r]
         moving = move[every, i] > 0.0
@@ -434,15 +449,27 @@ def _stagger_rows(start, target, windows, move, base, d, clearance, turn, sample
         count = placed[act].sum(-1)
         rank = np.argsort(~placed[act], axis=-1, kind="stable")[:, :count.max()]  # (A, M)
         rank = np.where(np.arange(rank.shape[1]) < count[:, None], rank, rank[:, :1])
-        at = chosen[act[:, None], rank]  # their delays
+        theirs = [x[act[:, None], rank] for x in held]  # (A, M, 5 G)
         gap2 = 0.0
-        for x in xy:
-            mine = x[act, i[act]][:, None]  # (A, 1, K, S)
-            theirs = x[act[:, None], rank, at][:, :, None]  # (A, M, 1, S)
-            gap2 = gap2 + (mine - theirs) ** 2
-        least = np.sqrt(gap2.min((1, 3)))  # (A, K)
+        for x, y in zip(first, theirs):
+            gap2 = gap2 + (x[act, i[act]][:, None] - y) ** 2
+        least = np.sqrt(gap2.min((1, 2)))  # (A,): at no delay
         clear = least >= clearance
-        chosen[act, i[act]] = np.where(clear.any(-1), clear.argmax(-1), least.argmax(-1))
+        chosen[act[clear], i[act[clear]]] = 0
+        if clear.all():
+            continue
+        bad, ib = act[~clear], i[act[~clear]]
+        mine = points(bad, ib, later)  # (B, K - 1, 5 G)
+        gap2 = 0.0
+        for x, y in zip(mine, theirs):
+            gap2 = gap2 + (x[:, None] - y[~clear][:, :, None]) ** 2  # (B, M, K - 1, 5 G)
+        least = np.concatenate([least[~clear][:, None], np.sqrt(gap2.min((1, 3)))], -1)
+        ok = least >= clearance
+        pick = np.where(ok.any(-1), ok.argmax(-1), least.argmax(-1))
+        chosen[bad, ib] = pick
+        moved = np.flatnonzero(pick > 0)
+        for h, x in zip(held, mine):
+            h[bad[moved], ib[moved]] = x[moved, pick[moved] - 1]
     return np.take_along_axis(candidates, chosen, -1)
 
 
