@@ -554,33 +554,42 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     P = len(windows)
     moves = np.abs(target - start).max(-1) > 0.0  # (E, N)
     # each robot's shortest feasible duration: bisection on the duration grid (every bound is
-    # monotone in the duration: all rates shrink as it grows); robots on their own (M of them
-    # move), the duration-free parts of the references computed once
-    m = np.flatnonzero(moves.ravel())
-    hi = np.full((P, len(m), 1), len(DURATIONS) - 1)  # feasible, or the longest duration
-    if len(m):
-        def robots(a, shape=()):  # per robot, (E, N) + shape -> (M, 1) + shape
+    # monotone in the duration: all rates shrink as it grows); each distinct robot and timing
+    # once (the same move in several patterns or environments), the duration-free parts of the
+    # references computed once
+    m = np.flatnonzero(moves.ravel())  # the moving robots
+    M = len(m)
+    own = np.zeros((P, E * N))
+    if M:
+        def robots(a, shape=()):  # (E, N) + shape -> (M, size)
             a = np.broadcast_to(np.asarray(a, float), (E, N) + shape)
-            return a.reshape((E * N, 1) + shape)[m]
-        per = Bounds(robots(bounds.v_min), robots(bounds.v_max), bounds.max_heading,
-                     robots(bounds.max_turn_rate), bounds.max_torque, bounds.clearance,
-                     bounds.min_clearance)
-        c0, rigid, (s1, s2, s3), gap = _curve(  # each moving robot as a row of one (M, 1)
-            robots(start, (2,)), robots(target, (2,)),
-            windows.reshape(P, E * N, 1, 2, 2)[:, m], GRID[:, None, None, None],
-            robots(base, (2,)),
-            None if turn is None else robots(np.asarray(turn, float)[:, None])[:, 0])
-        frame = np.arctan2(rigid[..., 1], rigid[..., 0])  # (G, P, M)
+            return a.reshape(E * N, -1)[m]
+        turns = np.zeros(E) if turn is None else np.asarray(turn, float)
+        inputs = [robots(start, (2,)), robots(target, (2,)), robots(base, (2,)),
+                  robots(bounds.v_min), robots(bounds.v_max), robots(bounds.max_turn_rate),
+                  robots(turns[:, None])]
+        timing = windows.reshape(P, E * N, 4)[:, m]  # (P, M, 4)
+        columns = np.concatenate([np.broadcast_to(x, (P,) + x.shape) for x in inputs]
+                                 + [timing], -1).reshape(P * M, -1)
+        _, first, which = np.unique(columns.view(np.uint64), axis=0, return_index=True,
+                                    return_inverse=True)  # the same bits: the same column
+        col = [x[first % M][:, None] for x in inputs]  # (U, 1, size): a row of one robot each
+        per = Bounds(col[3][..., 0], col[4][..., 0], bounds.max_heading, col[5][..., 0],
+                     bounds.max_torque, bounds.clearance, bounds.min_clearance)
+        c0, rigid, (s1, s2, s3), gap = _curve(
+            col[0], col[1], timing.reshape(P * M, 1, 2, 2)[first], GRID[:, None, None],
+            col[2], None if turn is None else col[6][:, 0, 0])
+        frame = np.arctan2(rigid[..., 1], rigid[..., 0])  # (G, U, 1)
         rates = (s1 * gap, s2 * gap, s3 * gap)
-        lo = np.full((P, len(m), 1), -1)  # infeasible (or below the grid)
+        lo = np.full((len(first), 1), -1)  # infeasible (or below the grid)
+        hi = np.full((len(first), 1), len(DURATIONS) - 1)  # feasible, or the longest duration
         while (hi - lo > 1).any():
             mid = (lo + hi) // 2
             ok = _feasible(rigid, frame, rates, DURATIONS[np.maximum(mid, 0)], per, nominal)
             search = hi - lo > 1
             hi = np.where(search & ok, mid, hi)
             lo = np.where(search & ~ok, mid, lo)
-    own = np.zeros((P, E * N))
-    own[:, m] = DURATIONS[hi[..., 0]]
+        own[:, m] = DURATIONS[hi[which.ravel(), 0]].reshape(P, M)
     own = own.reshape(P, E, N)
     synced = np.where(moves, own.max(-1, keepdims=True), 0.0)
     # each pattern with the robots' starts staggered (prioritised planning in time)
