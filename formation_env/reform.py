@@ -525,7 +525,10 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
         *scalars, d, -1.0 if turn is None else 1.0, N, *nominal))
     keys = [common + b"".join(np.ascontiguousarray(a[e]).tobytes() for a in row)
             for e in range(E)]
-    new = list({k: e for e, k in enumerate(keys) if k not in _memo}.values())  # each once
+    found = {k: _memo[k] for k in keys if k in _memo}
+    for k in found:
+        _memo.move_to_end(k)
+    new = list({k: e for e, k in enumerate(keys) if k not in found}.values())  # each once
     if new:
         sub = np.array(new)
         fields = list(bounds)
@@ -535,14 +538,12 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
                      Bounds(*fields), nominal, d,
                      None if turn is None else np.broadcast_to(turn, (E,))[sub])
         for q, e in enumerate(new):
-            _memo[keys[e]] = tuple(np.array(a[q]) for a in part)
-            while len(_memo) > MEMO_SIZE:
-                _memo.popitem(last=False)
-    for k in keys:
-        _memo.move_to_end(k)
-    rows = [_memo[k] for k in keys]
-    if not rows:
+            found[keys[e]] = _memo[keys[e]] = tuple(np.array(a[q]) for a in part)
+        while len(_memo) > MEMO_SIZE:
+            _memo.popitem(last=False)
+    if not E:
         return _plan(start, target, base, bounds, nominal, d, turn)
+    rows = [found[k] for k in keys]
     return Plan(*(np.stack([r[q] for r in rows]) for q in range(4)))
 
 

@@ -354,7 +354,7 @@ def test_plans_are_bit_for_bit_those_recorded_before_the_rewrite():
 def test_each_row_is_planned_as_if_alone(monkeypatch):
     """A row's plan does not depend on the others (what makes the memo exact): rows planned one
     at a time, all of a kind in one batch in another order, and through a memo too small to
-    keep them all give the recorded bits."""
+    keep a batch give the recorded bits."""
     cases = [c for c in recorded_plans() if c[0][0].shape[1] <= 10]
     for args, want in cases[::3]:
         for e in range(len(args[0])):
@@ -372,9 +372,9 @@ def test_each_row_is_planned_as_if_alone(monkeypatch):
         f[order] if np.ndim(f) else f for f in bounds)), sixes[0][0][4], sixes[0][0][5],
         cat[3][order])
     assert_same_bits(got, [w[order] for w in want])
-    monkeypatch.setattr(reform, "MEMO_SIZE", 5)
+    monkeypatch.setattr(reform, "MEMO_SIZE", 2)  # fewer than some batches hold
     reform.clear_memo()
     for args, want in sixes:
         assert_same_bits(reform.plan(*args), want)
-        assert len(reform._memo) <= 5
+        assert len(reform._memo) <= 2
     reform.clear_memo()
