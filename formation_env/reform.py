@@ -21,10 +21,12 @@ sources and the lower bounds; in short:
   Erdmann and Lozano-Perez, Algorithmica 1987); the shortest that keeps ``clearance`` wins,
   else the shortest that keeps ``min_clearance``, else the most separated.
 
-Pure batched functions; the simulation (``sim.py``) keeps the plan (``duration``, ``windows``,
-and a prior plan it waits for) and evaluates :func:`planned_offsets` (the ``ops.elementwise``
-formula :func:`planned_axis`) every step, which both backends consume
-(``Simulation.slot_offsets``).
+Pure batched functions, each row of a batch planned on its own (the same bits alone or in any
+batch: ``tests/test_reform.py`` replays plans recorded from the first, unbatched version), so
+:func:`plan` keeps the plans of recent distinct rows.  The simulation (``sim.py``) keeps the
+plan (``duration``, ``windows``, and a prior plan it waits for) and evaluates
+:func:`planned_offsets` (the ``ops.elementwise`` formula :func:`planned_axis`) every step,
+which both backends consume (``Simulation.slot_offsets``).
 """
 
 from __future__ import annotations
@@ -318,11 +320,12 @@ def _reference_points(start, target, windows, T, base, d, tau, turn=None):
 
 
 def _feasible(rigid, frame, rates, T, bounds, nominal):
-    """Whether the references of durations ``T (P, M, 1)`` keep every bound at every grid
-    instant (the heading against the frame's own direction of motion there, ``frame``): ``(P,
-    M, 1)``.  ``rigid, frame`` and the duration-free ``rates = (s1 gap, s2 gap, s3 gap)`` over
-    ``(G, P, M, 1)`` (:func:`_curve`); ``bounds`` with per-robot fields ``(M, 1)``.  The
-    cheap bounds are checked first, the heading only where they hold (the same booleans)."""
+    """Whether the references of durations ``T (U, 1)`` (``U`` robot moves, each a row of one)
+    keep every bound at every grid instant (the heading against the frame's own direction of
+    motion there, ``frame``): ``(U, 1)``.  ``rigid, frame`` and the duration-free ``rates =
+    (s1 gap, s2 gap, s3 gap)`` over ``(G, U, 1)`` (:func:`_curve`); ``bounds`` with per-move
+    fields ``(U, 1)``.  The cheap bounds are checked first, the heading only where they hold
+    (the same booleans as all at once)."""
     Tn = np.maximum(T, 1e-9)[..., None]
     g1, g2, g3 = rates
     c1 = rigid + g1 / Tn
@@ -363,7 +366,7 @@ def _separation(points, c0):
 
 SEGMENT = (0.0, 0.25, 0.5, 0.75, 1.0)  # points from the axle midpoint to the reference point
 DELAYS = np.array([0.0, 0.125, 0.25, 0.375, 0.5, 0.75, 1.0])  # fractions of the longest move
-_STAGGER_CHUNK = 360  # robots x rows per batch of stagger's arrays (memory ~ 15 MB)
+_STAGGER_CHUNK = 360  # robots x rows per batch of stagger's arrays (some 10 MB)
 
 
 def stagger(start, target, windows, move, base, d, clearance, turn=None, samples=97):
