@@ -309,6 +309,19 @@ def _evaluate_envs(first, stop, inputs, constants, weights, outputs):
                 weights)
 
 
+@_inner
+def _evaluation_outputs(B, N, obs_size):
+    """The arrays :func:`_evaluate_envs` writes for ``B`` environments of ``N`` robots, in the
+    order of its ``outputs``: observations (float32), rewards, then the ``sim.MEASUREMENTS``
+    arrays (separations, min_separation, gaps, collision, robot_collision, tracking,
+    formation_error, intrusion, task_led, path_complete)."""
+    P = N * (N - 1) // 2
+    return (np.empty((B, N, obs_size), np.float32), np.empty((B, N)), np.empty((B, P)),
+            np.empty(B), np.empty((B, P)), np.zeros(B, np.bool_), np.zeros((B, N), np.bool_),
+            np.empty((B, N)), np.empty(B), np.empty((B, N)), np.empty(B, np.bool_),
+            np.empty(B, np.bool_))
+
+
 def _make_evaluate(parallel, formulas):
     def evaluate(state, heading, frame_table, frame_rows, offsets, rate1, rate2, rate3,
                  has_rates, leader, active_zone, time, action, d, zone_flags, task_led_table,
@@ -324,18 +337,8 @@ def _make_evaluate(parallel, formulas):
         obs_size)`` float32 (clipped), the rewards and the arrays of ``measurements``
         (``sim.MEASUREMENTS``)."""
         B, N = state.shape[0], state.shape[1]
-        P = N * (N - 1) // 2
         memo = heading.reshape(3, B * N)
-        obs = np.empty((B, N, obs_size), np.float32)
-        separations, gaps = np.empty((B, P)), np.empty((B, P))
-        min_separation = np.empty(B)
-        collision = np.zeros(B, np.bool_)
-        robot_collision = np.zeros((B, N), np.bool_)
-        tracking, intrusion = np.empty((B, N)), np.empty((B, N))
-        formation_error = np.empty(B)
-        task_led = np.empty(B, np.bool_)
-        path_complete = np.empty(B, np.bool_)
-        rewards = np.empty((B, N))
+        outputs = _evaluation_outputs(B, N, obs_size)
         low = -observation_high
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
         size = -(-B // chunks) if parallel else B  # chunks of envs, one prange iteration each
@@ -345,8 +348,6 @@ def _make_evaluate(parallel, formulas):
         # (weights apart: parfors take no tuple within a tuple)
         constants = (has_rates, d, zone_flags, task_led_table, low, observation_high, body_gap,
                      reach, path_end, terminate_on_collision)
-        outputs = (obs, rewards, separations, min_separation, gaps, collision, robot_collision,
-                   tracking, formation_error, intrusion, task_led, path_complete)
         for chunk in numba.prange(count):  # each with its own scratch memory
             weights = _weights(weight_array)  # (here: parfors lose a namedtuple's class)
             _evaluate_envs(chunk * size, min(B, (chunk + 1) * size), inputs, constants, weights,
@@ -436,24 +437,16 @@ def _make_step(parallel, formulas):
         whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`)
         ``drawn`` (rows of the others undefined), and the arrays of ``measurements``."""
         B, N = state.shape[0], state.shape[1]
-        P = N * (N - 1) // 2
         memo = heading.reshape(3, B * N)
         torque = np.empty((B, N, 2))
         end_state, next_state = np.empty_like(state), np.empty_like(state)
         new_time = np.empty(B)
         current, switch_zone = np.empty(B, np.int64), np.empty(B, np.int64)
         entered = np.zeros(B, np.bool_)
-        obs = np.empty((B, N, obs_size), np.float32)
         final = np.empty((B, N, obs_size), np.float32)
-        separations, gaps = np.empty((B, P)), np.empty((B, P))
-        min_separation = np.empty(B)
-        collision = np.zeros(B, np.bool_)
-        robot_collision = np.zeros((B, N), np.bool_)
-        tracking, intrusion = np.empty((B, N)), np.empty((B, N))
-        formation_error = np.empty(B)
-        task_led = np.empty(B, np.bool_)
-        path_complete = np.empty(B, np.bool_)
-        rewards = np.empty((B, N))
+        evaluate_outputs = _evaluation_outputs(B, N, obs_size)
+        (obs, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
+         formation_error, intrusion, task_led, path_complete) = evaluate_outputs
         terminated, truncated = np.empty(B, np.bool_), np.empty(B, np.bool_)
         info = np.empty((6, B), np.int64)
         drawn = np.empty((B, draws))
@@ -471,9 +464,6 @@ def _make_step(parallel, formulas):
                            no_rates, no_rates, leader, active_zone, new_time, action)
         evaluate_constants = (False, d, zone_flags, task_led_table, low, observation_high,
                               body_gap, reach, path_end, terminate_on_collision)
-        evaluate_outputs = (obs, rewards, separations, min_separation, gaps, collision,
-                            robot_collision, tracking, formation_error, intrusion, task_led,
-                            path_complete)
         start = (start_state, start_obs, start_slots, start_offset_start, start_offset_target,
                  start_prior_slots, start_ints)
         for chunk in numba.prange(count):  # chunks of environments, each in the order of step

@@ -121,17 +121,15 @@ def _make_drive(formulas):
         (reward, fe_sum, seg_steps, held_steps, last_above, final_fe, min_sep, hit, terminated,
          truncated) = stats
         B, N = state.shape[0], state.shape[1]
-        P = N * (N - 1) // 2
         low = -high
         torque, action = np.zeros((B, N, 2)), np.zeros((B, N, 2))
         offsets, rate1, rate2, rate3 = (np.zeros((B, N, 2)), np.zeros((B, N, 2)),
                                         np.zeros((B, N, 2)), np.zeros((B, N, 2)))
         switch_zone, entered = np.empty(B, np.int64), np.zeros(B, np.bool_)
-        rewards, tracking, intrusion = np.empty((B, N)), np.empty((B, N)), np.empty((B, N))
-        separations, gaps = np.empty((B, P)), np.empty((B, P))
-        min_separation, formation_error = np.empty(B), np.empty(B)
-        collision, robot_collision = np.zeros(B, np.bool_), np.zeros((B, N), np.bool_)
-        task_led, path_complete = np.empty(B, np.bool_), np.empty(B, np.bool_)
+        # the evaluation writes its observations into the wrapper's own (obs), not a new array
+        (_, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
+         formation_error, intrusion, task_led, path_complete) = kernels._evaluation_outputs(
+            B, N, obs.shape[2])
         memo_flat = memo.reshape(3, B * N)
         advance_inputs = (state, memo_flat, torque, time, steps, active_zone, mbar_v, mbar_w,
                           coriolis, viscous, coulomb, disturbance)

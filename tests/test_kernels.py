@@ -452,17 +452,13 @@ def test_a_forked_child_steps_a_large_batch():
 
 # --- the batched env's one-pass step (Simulation.transition, kernels.step) -----------------------
 
-FUSED_CASES = {
-    "paper": lambda: load_scenario("paper"),
-    "paper_disturbed (friction)": lambda: load_scenario("paper_disturbed"),
-    "six_robots (circle, switch margin)": lambda: load_scenario(
-        "six_robots", control={"reform": "exchange"}),
+FUSED_CASES = {  # the CASES the one-pass step takes, and two of its own
+    **{name: CASES[name] for name in ("paper", "paper_disturbed (friction)",
+                                      "six_robots (circle, switch margin)", "lemniscate")},
     "substeps, torque disturbance": lambda: load_scenario(
         "paper", substeps=3, disturbance={"torque_bias": [0.05, 0.1],
                                           "torque_amplitude": [0.05, 0.1],
                                           "torque_frequency": [0.2, 2.0]}),
-    "lemniscate": lambda: with_path("paper", dict(type="lemniscate", centre=[3.0, 0.0],
-                                                  size=6.0, rate=0.1)),
     "paper variant (Coriolis)": lambda: load_scenario("paper", model={"variant": "paper"}),
 }
 
