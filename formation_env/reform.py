@@ -36,7 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env import control, formation, ops
+from formation_env import control, formation, ops, zones
 
 REFORMS = ("exchange", "blend", "planned")
 LONGITUDINAL, LATERAL = 0, 1
@@ -237,20 +237,10 @@ def move_time_bound(delta, speed, v_min, v_max, max_heading):
 
 def assign_slots(cost, leader, leader_slot):
     """The slots ``(N,)`` that minimise the sum of squared move times ``cost (N robots, N
-    slots)`` (:func:`scipy.optimize.linear_sum_assignment`, the Hungarian method), robot
-    ``leader`` kept in ``leader_slot`` (the leader rule's choice).  Squares favour several
-    short moves over one long one: the slowest move sets the transition's length."""
-    from scipy.optimize import linear_sum_assignment
-
-    n = cost.shape[0]
-    robots = np.array([i for i in range(n) if i != leader], dtype=int)
-    slots = np.array([k for k in range(n) if k != leader_slot], dtype=int)
-    out = np.empty(n, dtype=np.int64)
-    out[leader] = leader_slot
-    if len(robots):
-        r, c = linear_sum_assignment(cost[np.ix_(robots, slots)] ** 2)
-        out[robots[r]] = slots[c]
-    return out
+    slots)`` (:func:`zones.hungarian_slots`), robot ``leader`` kept in ``leader_slot`` (the
+    leader rule's choice).  Squares favour several short moves over one long one: the slowest
+    move sets the transition's length."""
+    return zones.hungarian_slots(cost ** 2, leader, leader_slot)
 
 
 BALANCED = ("longitudinal_then_lateral", "lateral_then_longitudinal")  # after PATTERNS

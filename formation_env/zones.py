@@ -75,15 +75,31 @@ def exchange_slots(slot_of_robot, old_leader, new_leader):
     return slots
 
 
+def hungarian_slots(cost, leader, leader_slot):
+    """The slots ``(N,)`` that minimise the sum of ``cost (N robots, N slots)`` over the robots
+    (:func:`scipy.optimize.linear_sum_assignment`, the Hungarian method), robot ``leader`` kept
+    in slot ``leader_slot``."""
+    from scipy.optimize import linear_sum_assignment
+
+    n = cost.shape[0]
+    robots = np.array([i for i in range(n) if i != leader], dtype=int)
+    slots = np.array([k for k in range(n) if k != leader_slot], dtype=int)
+    out = np.empty(n, dtype=np.int64)
+    out[leader] = leader_slot
+    if len(robots):
+        r, c = linear_sum_assignment(cost[np.ix_(robots, slots)])
+        out[robots[r]] = slots[c]
+    return out
+
+
 def min_travel_slots(positions, slot_positions, new_leader):
     """Slots that minimise the total distance travelled, the new leader fixed to slot 0.
 
     ``positions (..., N, 2)`` are the robots', ``slot_positions (..., N, 2)`` where each slot
     is now, ``new_leader`` an int or ``(...)``; the followers are matched to slots 1..N-1 by
-    the Hungarian method, one assignment per leading index.  Returns ``(..., N)`` slots.
+    the Hungarian method (:func:`hungarian_slots`), one assignment per leading index.  Returns
+    ``(..., N)`` slots.
     """
-    from scipy.optimize import linear_sum_assignment
-
     positions, slot_positions = np.asarray(positions), np.asarray(slot_positions)
     lead = np.asarray(new_leader)
     n = positions.shape[-2]
@@ -91,16 +107,9 @@ def min_travel_slots(positions, slot_positions, new_leader):
     robots = np.broadcast_to(positions, shape + (n, 2)).reshape(-1, n, 2)
     slots_now = np.broadcast_to(slot_positions, shape + (n, 2)).reshape(-1, n, 2)
     lead = np.broadcast_to(lead, shape).reshape(-1)
-    others = np.array([[i for i in range(n) if i != j] for j in range(n)],
-                      dtype=int).reshape(n, n - 1)
-    followers = others[lead]  # (M, N - 1)
-    rows_of = np.arange(len(lead))[:, None]
-    cost = np.linalg.norm(robots[rows_of, followers][:, :, None, :]
-                          - slots_now[:, None, 1:, :], axis=-1)  # (M, N - 1, N - 1)
-    slots = np.zeros((len(lead), n), dtype=int)
-    for m in range(len(lead)):
-        rows, cols = linear_sum_assignment(cost[m])
-        slots[m, followers[m, rows]] = cols + 1
+    cost = np.linalg.norm(robots[:, :, None, :] - slots_now[:, None, :, :], axis=-1)  # (M, N, N)
+    slots = np.array([hungarian_slots(cost[m], lead[m], 0) for m in range(len(lead))],
+                     dtype=np.int64).reshape(len(lead), n)
     return slots.reshape(shape + (n,))
 
 
