@@ -361,23 +361,15 @@ _STAGGER_CHUNK = 360  # robots x rows per batch of stagger's arrays (some 10 MB)
 
 def stagger(start, target, windows, move, base, d, clearance, turn=None, samples=97):
     """Prioritised planning in time (Erdmann and Lozano-Perez 1987; velocity tuning as in
-    Kant and Zucker 1986): the moves of durations ``move (N,)`` keep their paths and profiles,
-    and each robot, the longest move first, starts after the least delay of :data:`DELAYS`
+    Kant and Zucker 1986): the moves of durations ``move`` keep their paths and profiles, and
+    each robot, the longest move first, starts after the least delay of :data:`DELAYS`
     (fractions of the longest move) at which its segment points keep ``clearance`` from those
     of every robot placed before it (and of the robots that stay), else after the delay that
-    keeps them farthest apart.  One environment: ``start, target (N, 2)``, ``windows (N, 2,
-    2)``, ``base (N, 2)``, ``turn`` a number or None.  Returns each robot's delay ``(N,)``
-    (:func:`stagger_batch` of one row)."""
-    turn = None if turn is None else np.asarray(turn, dtype=float).reshape(1)
-    return stagger_batch(start[None], target[None], windows[None], move[None], base[None], d,
-                         clearance, turn, samples)[0]
-
-
-def stagger_batch(start, target, windows, move, base, d, clearance, turn=None, samples=97):
-    """:func:`stagger` of ``R`` independent rows at once: ``start, target, base (R, N, 2)``,
-    ``windows (R, N, 2, 2)``, ``move (R, N)``, ``turn (R,)`` or None; delays ``(R, N)``.
-    Every row's numbers are those of the row alone (elementwise formulas and exact
-    reductions; the square root after the least square, sqrt being monotone)."""
+    keeps them farthest apart.  For ``R`` independent rows (environments and patterns):
+    ``start, target, base (R, N, 2)``, ``windows (R, N, 2, 2)``, ``move (R, N)``, ``turn
+    (R,)`` or None.  Returns each robot's delay ``(R, N)``.  Every row's numbers are those of
+    the row alone (elementwise formulas and exact reductions; the square root after the least
+    square, sqrt being monotone)."""
     R, n = move.shape
     delay = np.zeros((R, n))
     longest = move.max(-1) if n else np.zeros(R)
@@ -392,7 +384,7 @@ def stagger_batch(start, target, windows, move, base, d, clearance, turn=None, s
 
 
 def _stagger_rows(start, target, windows, move, base, d, clearance, turn, samples):
-    """:func:`stagger_batch` of rows whose longest move is positive, ``n >= 2``.  Each robot's
+    """:func:`stagger` of rows whose longest move is positive, ``n >= 2``.  Each robot's
     points at the other delays are computed only when it does not keep clear at no delay."""
     R, n = move.shape
     longest = move.max(-1)  # (R,)
@@ -589,7 +581,7 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     # each pattern with the robots' starts staggered (prioritised planning in time)
     clearance = float(np.min(bounds.clearance))
     e = np.repeat(np.arange(E)[None], P, 0).ravel()
-    delay = stagger_batch(start[e], target[e], windows.reshape(P * E, N, 2, 2),
+    delay = stagger(start[e], target[e], windows.reshape(P * E, N, 2, 2),
                           own.reshape(P * E, N), np.broadcast_to(base, (E, N, 2))[e], d,
                           clearance, None if turn is None else np.asarray(turn, float)[e])
     delay = delay.reshape(P, E, N)
