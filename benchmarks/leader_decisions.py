@@ -80,7 +80,14 @@ def main(argv=None):
                                                              "min_travel"])
     p.add_argument("--reform", default=None, choices=["exchange", "planned"],
                    help="override the scenario's control.reform (both envs)")
+    p.add_argument("--memo-size", type=int, default=None,
+                   help="cases reform.plan keeps (formation_env.reform.MEMO_SIZE; 0: none)")
     args = p.parse_args(argv)
+    if args.memo_size is not None:
+        from formation_env import reform
+
+        reform.MEMO_SIZE = args.memo_size
+        reform.clear_memo()
     scenario = scenario_of(args.scenario, args.reform)
     rows = [("legacy LeaderSelectWrapper", 1,
              lambda: legacy_rate(scenario, args.seconds, args.rule))]
