@@ -428,14 +428,19 @@ def _make_step(parallel, formulas):
         (:func:`_exchange_switch`), :func:`evaluate`, the episode end
         (``measures.episode_end``) and, if it ended, the restart (:func:`_restart`).  Updates
         ``steps``, ``leader``, ``slots``, ``active_zone``, ``offset_start``, ``offset_target``,
-        ``switch_time``, ``prior_leader``, ``prior_slots`` in place; returns the new ``state``,
-        ``time`` and ``current_zone`` (restarted), the step's end state, ``info (6, B)``
-        int64 rows (``current_zone``, ``active_zone``, ``leader``, ``steps`` at the step's end,
-        the zone left by a switch, -2 for none, and the old leader), the observations
-        (restarted), rewards, ``terminated``, ``truncated``, the ended environments' last
-        observations ``final`` and their next episode's ``draws`` uniforms from the generators
-        whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`)
-        ``drawn`` (rows of the others undefined), and the arrays of ``measurements``."""
+        ``switch_time``, ``prior_leader``, ``prior_slots`` in place; returns ``ready`` (False,
+        and nothing changed, if ``frame_table`` has no row for a step some environment reaches:
+        the caller extends it and calls again), the new ``state``, ``time`` and
+        ``current_zone`` (restarted), the step's end state, ``info (4, B)`` int64 rows
+        (``current_zone``, ``active_zone``, ``leader``, ``steps`` at the step's end), the
+        switches ``(S, 6)`` (environment, step, zone left, zone entered, old and new leader),
+        the ended environments ``(E,)`` in order, the observations (restarted), rewards,
+        ``terminated``, ``truncated``, the ended environments' last observations ``final`` and
+        their next episode's ``draws`` uniforms from the generators whose state is at
+        ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`) ``drawn`` (rows of
+        the others undefined), and the arrays of ``measurements``.  What the caller reads per
+        switch and per ended environment is listed here, in one serial pass after the
+        parallel one, so that Python does not search the batch for it."""
         B, N = state.shape[0], state.shape[1]
         memo = heading.reshape(3, B * N)
         torque = np.empty((B, N, 2))
@@ -448,7 +453,8 @@ def _make_step(parallel, formulas):
         (obs, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
          formation_error, intrusion, task_led, path_complete) = evaluate_outputs
         terminated, truncated = np.empty(B, np.bool_), np.empty(B, np.bool_)
-        info = np.empty((6, B), np.int64)
+        info = np.empty((4, B), np.int64)
+        left_zone, old_leader = np.empty(B, np.int64), np.empty(B, np.int64)
         drawn = np.empty((B, draws))
         low = -observation_high
         no_rates = np.zeros((1, 1, 2))
@@ -466,6 +472,15 @@ def _make_step(parallel, formulas):
                               body_gap, reach, path_end, terminate_on_collision)
         start = (start_state, start_obs, start_slots, start_offset_start, start_offset_target,
                  start_prior_slots, start_ints)
+        ready = True
+        for b in range(B):
+            ready &= steps[b] + 1 < frame_table.shape[0]
+        if not ready:
+            return (False, next_state, new_time, current, end_state, info,
+                    np.empty((0, 6), np.int64), np.empty(0, np.int64), obs, rewards, terminated,
+                    truncated, final, drawn, separations, min_separation, gaps, collision,
+                    robot_collision, tracking, formation_error, intrusion, task_led,
+                    path_complete)
         for chunk in numba.prange(count):  # chunks of environments, each in the order of step
             first, stop = chunk * size, min(B, (chunk + 1) * size)
             weights = _weights(weight_array)  # (here: parfors lose a namedtuple's class)
@@ -476,9 +491,8 @@ def _make_step(parallel, formulas):
                         torque[b, i, k] = a * torque_limit
             _advance_envs(first, stop, advance_inputs, advance_constants, advance_outputs)
             for b in range(first, stop):
-                info[4, b], info[5, b] = -2, leader[b]
+                left_zone[b], old_leader[b] = active_zone[b], leader[b]
                 if entered[b]:
-                    info[4, b] = active_zone[b]
                     _exchange_switch(b, switch_zone[b], new_time, leader, slots, active_zone,
                                      offset_start, offset_target, switch_time, prior_leader,
                                      prior_slots, specialist, shape_offsets)
@@ -500,9 +514,25 @@ def _make_step(parallel, formulas):
                     if rng_states[b]:  # the next episode's draws, as uniforms() makes them
                         for k in range(draws):
                             drawn[b, k] = next_double(rng_states[b])
-        return (next_state, new_time, current, end_state, info, obs, rewards, terminated,
-                truncated, final, drawn, separations, min_separation, gaps, collision,
-                robot_collision, tracking, formation_error, intrusion, task_led, path_complete)
+        switched, stopped = 0, 0
+        for b in range(B):
+            switched += entered[b]
+            stopped += terminated[b] | truncated[b]
+        switches, ended = np.empty((switched, 6), np.int64), np.empty(stopped, np.int64)
+        switched, stopped = 0, 0
+        for b in range(B):
+            if entered[b]:
+                row = switches[switched]
+                row[0], row[1], row[2], row[3], row[4], row[5] = (
+                    b, info[3, b], left_zone[b], info[1, b], old_leader[b], info[2, b])
+                switched += 1
+            if terminated[b] | truncated[b]:
+                ended[stopped] = b
+                stopped += 1
+        return (True, next_state, new_time, current, end_state, info, switches, ended, obs,
+                rewards, terminated, truncated, final, drawn, separations, min_separation, gaps,
+                collision, robot_collision, tracking, formation_error, intrusion, task_led,
+                path_complete)
 
     return numba.njit(cache=True, nogil=True, parallel=parallel)(step)
 

@@ -384,8 +384,9 @@ class Simulation:
 
     def _rng_table(self):
         """The state addresses ``(B,)`` of the environments' generators (0: none, not a PCG64,
-        or shared by two environments: drawn one by one) and their ``next_double``, rebuilt
-        when :attr:`np_random` changed; None without compiled code."""
+        or shared by two environments: drawn one by one), their ``next_double`` and whether
+        every address is set, rebuilt when :attr:`np_random` changed; None without compiled
+        code."""
         if kernels is None or kernels.numba.config.DISABLE_JIT:
             return None
         gens, cached = self._np_random, self._rng_states
@@ -402,10 +403,10 @@ class Simulation:
                     cached.setdefault("next_double", bits.ctypes.next_double)
             # the list and its generators kept: their states stay where the addresses point
             cached.update(key=(id(gens), gens.version), gens=gens, seen=list(gens),
-                          addresses=addresses)
+                          addresses=addresses, all=bool(addresses.all()))
         if "next_double" not in cached:
             return None
-        return cached["addresses"], cached["next_double"]
+        return cached["addresses"], cached["next_double"], cached["all"]
 
     def _draw_disturbance(self, ids, rngs=None, u=None):
         """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``
@@ -742,17 +743,16 @@ class Simulation:
         self.active_zone[envs] = new_zones
         new_leaders = self.rule_leaders(ctl.leader_rule, envs)
         self._assign(envs, new_leaders)
-        return self._events(envs, self.time[envs], self.steps[envs], old_zones, new_zones,
-                            old_leaders, new_leaders)
+        return self._events(zip(envs.tolist(), self.time[envs].tolist(),
+                                self.steps[envs].tolist(), old_zones.tolist(), new_zones.tolist(),
+                                old_leaders.tolist(), new_leaders.tolist()))
 
-    def _events(self, envs, time, steps, old_zones, new_zones, old_leaders, new_leaders):
-        """The switch events (dicts) of environments ``envs``, given arrays over them."""
+    def _events(self, rows):
+        """The switch events (dicts) of rows ``(env, time, step, zone left, zone entered, old
+        leader, new leader)`` of Python numbers."""
         names = self.zone_names
         return [dict(env=b, time=t, step=k, from_zone=names[z0], to_zone=names[z1],
-                     old_leader=l0, new_leader=l1)
-                for b, t, k, z0, z1, l0, l1 in zip(
-                    envs.tolist(), time.tolist(), steps.tolist(), old_zones.tolist(),
-                    new_zones.tolist(), old_leaders.tolist(), new_leaders.tolist())]
+                     old_leader=l0, new_leader=l1) for b, t, k, z0, z1, l0, l1 in rows]
 
     def assign_leader(self, b, new_leader):
         """Override the leader chosen at the last switch (for learned leader selection): env
@@ -928,38 +928,36 @@ class Simulation:
 
         Returns ``(obs, m, rewards, terminated, truncated, end, info, events, final, ended)``:
         the observations (of the next episode for the ended environments), measurements and
-        rewards of the step; ``end (B, N, 5)`` the state at the step's end; ``info (6, B)``
+        rewards of the step; ``end (B, N, 5)`` the state at the step's end; ``info (4, B)``
         int64 rows ``current_zone``, ``active_zone``, ``leader`` and ``steps`` at the step's
-        end (then two rows for the switch events); the switch events; ``final[b] (N, obs_dim)``
-        the last observations of the ``ended`` environments (an index array)."""
-        steps = self.steps
-        last = int(steps.max()) + 1
-        if not self.fused or last >= FRAME_TABLE_LIMIT:
-            raise ValueError("transition: needs Simulation.fused and fewer than "
-                             "FRAME_TABLE_LIMIT steps; use step, evaluate and reset")
-        table = self._frames_to(last)
+        end; the switch events; ``final[b] (N, obs_dim)`` the last observations of the
+        ``ended`` environments (an index array)."""
+        if not self.fused:
+            raise ValueError("transition: needs Simulation.fused; use step, evaluate and reset")
+        addresses, next_double, compiled = self._compiled_draws()
         p, terms = self.plant, self._plant_terms
-        rng_table = self._rng_table()
-        addresses, next_double = rng_table if rng_table is not None else (self._no_rngs,
-                                                                          _NEXT_DOUBLE)
-        (state, time, current, end, info, obs, rewards, terminated, truncated, final, drawn,
-         *values) = kernels.step(
-            self.state, self._heading, action, self.time, steps, self.active_zone, p.mbar_v,
-            p.mbar_w, p.coriolis, p.viscous, p.coulomb, terms["coriolis_on"],
-            terms["friction_on"], self.disturbance, *self._advance_constants, table,
-            self.leader, self.slots, self.offset_start, self.offset_target, self.switch_time,
-            self._prior_leader, self._prior_slots, self.specialist, self.shape_offsets,
-            *self._step_constants, max_cycles, *self._restart_template(), next_double,
-            addresses, 12 * self.num_robots)
+        while True:  # the frame table is extended only when a step needs a row past its end
+            (ready, state, time, current, end, info, switches, ended, obs, rewards, terminated,
+             truncated, final, drawn, *values) = kernels.step(
+                self.state, self._heading, action, self.time, self.steps, self.active_zone,
+                p.mbar_v, p.mbar_w, p.coriolis, p.viscous, p.coulomb, terms["coriolis_on"],
+                terms["friction_on"], self.disturbance, *self._advance_constants,
+                self._frames_to(1), self.leader, self.slots, self.offset_start,
+                self.offset_target, self.switch_time, self._prior_leader, self._prior_slots,
+                self.specialist, self.shape_offsets, *self._step_constants, max_cycles,
+                *self._restart_template(), next_double, addresses, 12 * self.num_robots)
+            if ready:
+                break
+            last = int(self.steps.max()) + 1
+            if last >= FRAME_TABLE_LIMIT:
+                raise ValueError("transition: needs fewer than FRAME_TABLE_LIMIT steps; use "
+                                 "step, evaluate and reset")
+            self._frames_to(last)
         self.state, self.time, self.current_zone = state, time, current
-        envs = np.flatnonzero(info[4] != -2)
-        events = []
-        if len(envs):
-            rows = info[:, envs]  # steps, from, to, old and new leader of the switches
-            events = self._events(envs, rows[3] * self.dt, rows[3], rows[4], rows[1], rows[5],
-                                  rows[2])
-        ended = np.flatnonzero(terminated | truncated)
-        if len(ended):
+        dt = self.dt
+        events = self._events([(b, k * dt, k, z0, z1, l0, l1)
+                               for b, k, z0, z1, l0, l1 in switches.tolist()])
+        if len(ended) and not (compiled and not self._disturbed):
             missing = addresses[ended] == 0  # drawn one by one
             if self._disturbed:
                 u = drawn[ended]
@@ -970,6 +968,15 @@ class Simulation:
                 self._uniforms(ended[missing], None, drawn.shape[1])
         return (obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards, terminated,
                 truncated, end, info, events, final, ended)
+
+    def _compiled_draws(self):
+        """``(addresses, next_double, all)`` for ``kernels.step``'s draws: the generators'
+        state addresses (:meth:`_rng_table`; zeros without one) and whether every environment
+        has one (then none is drawn one by one)."""
+        table = self._rng_table()
+        if table is None:
+            return self._no_rngs, _NEXT_DOUBLE, False
+        return table
 
     def _restart_template(self):
         """What :meth:`reset` without poses or order writes for an environment, apart from its

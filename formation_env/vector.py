@@ -184,8 +184,8 @@ class BatchedFormationEnv:
         (obs, m, rewards, terminated, truncated, end, info, events, rows,
          ended) = self.sim.transition(action, self.max_cycles)
         final = np.empty(self.num_envs, dtype=object)  # all None: Gymnasium 1.x's same-step form
-        if len(ended):  # views of rows: this step's own array
-            final[ended] = np.fromiter(rows[ended], dtype=object, count=len(ended))
+        for b in ended.tolist():  # copies: a view would keep the whole batch's rows alive
+            final[b] = rows[b].copy()
         infos = dict(pose=end[..., :3], velocity=end[..., 3:], zone=info[0], active_zone=info[1],
                      leader=info[2], min_separation=m["min_separation"],
                      collision=m["collision"], formation_error=m["formation_error"],
