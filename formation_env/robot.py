@@ -208,10 +208,10 @@ def disturbance(bias, amplitude, frequency, phase, t):
 def applied_torque(torque, limit, bias, amplitude, frequency, phase, t, disturbed):
     """A wheel torque as the plant applies it: saturated at ``limit``, plus the
     :func:`disturbance` if ``disturbed``."""
-    applied = clip(torque, -limit, limit)
-    if disturbed:
-        applied = applied + disturbance(bias, amplitude, frequency, phase, t)
-    return applied
+    saturated = clip(torque, -limit, limit)
+    if disturbed:  # (one name per value: numba's SSA check warns on a reassigned one here)
+        return saturated + disturbance(bias, amplitude, frequency, phase, t)
+    return saturated
 
 
 @elementwise
