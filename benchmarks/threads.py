@@ -1,8 +1,14 @@
-"""Batched step at B = 1024 (paper, N = 3) on 1 and 2 numba threads in one steady loop.
+"""Batched step at B = 1024 (paper, N = 3) on 1 and 2 numba threads in one steady loop, beside
+the machine's own ceiling.
 
 ``python -m benchmarks.threads`` prints the median agent-steps/s of 5 runs of 0.6 s per thread
-count and their ratio.  Run it under ``OMP_WAIT_POLICY=active`` or
-``NUMBA_THREADING_LAYER=workqueue`` to compare numba's ways of waiting (README, Limits).
+count and their ratio, then the same for a peer measured in the same run: a parallel region of
+pure arithmetic, one per call like the step's, sized to take as long as one step on one
+thread, with ~60 us of Python between calls as between steps.  The peer shares nothing
+between its threads, so its ratio is what this machine gives two threads now, in one region
+per call: the ceiling for the step's (a shared VM's second core is often worth less than a
+whole one).  Run it under ``OMP_WAIT_POLICY=passive`` or ``NUMBA_THREADING_LAYER=workqueue``
+to compare numba's ways of waiting (README, Limits).
 """
 
 import time
@@ -12,28 +18,63 @@ import numpy as np
 
 import formation_env
 
-B, RUNS, SECONDS = 1024, 5, 0.6
+B, RUNS, SECONDS, GAP = 1024, 5, 0.6, 60e-6
+
+
+@numba.njit(parallel=True, nogil=True)
+def _arithmetic(out, work):
+    """``out.shape[0]`` chunks of ``work`` square roots each, one chunk per prange iteration."""
+    for c in numba.prange(out.shape[0]):
+        total = 0.0
+        for k in range(work):
+            total += np.sqrt(k + out[c])
+        out[c] = total * 1e-300
+
+
+def _rate(call, threads):
+    """Median calls/s of ``RUNS`` runs of ``SECONDS`` on ``threads`` threads, after a warm-up."""
+    numba.set_num_threads(threads)
+    for _ in range(50):  # compile, start the threads
+        call()
+    runs = []
+    for _ in range(RUNS):
+        start, calls = time.perf_counter(), 0
+        while time.perf_counter() - start < SECONDS:
+            call()
+            calls += 1
+        runs.append(calls / (time.perf_counter() - start))
+    return float(np.median(runs))
 
 
 def main():
     venv = formation_env.BatchedFormationEnv("paper", num_envs=B)
     venv.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, (B, venv.num_robots, 2)).astype(np.float32)
-    rates = {}
-    for threads in (1, 2):
-        numba.set_num_threads(threads)
-        for _ in range(50):  # warm up (compile, start the threads)
-            venv.step(actions)
-        runs = []
-        for _ in range(RUNS):
-            start, steps = time.perf_counter(), 0
-            while time.perf_counter() - start < SECONDS:
-                venv.step(actions)
-                steps += 1
-            runs.append(steps * B * venv.num_robots / (time.perf_counter() - start))
-        rates[threads] = float(np.median(runs))
-        print(f"{threads} thread(s): {rates[threads] / 1e6:.2f} M agent-steps/s")
-    print(f"2 threads / 1 thread: {rates[2] / rates[1]:.2f}")
+    steps = {t: _rate(lambda: venv.step(actions), t) for t in (1, 2)}
+    for t in (1, 2):
+        print(f"{t} thread(s): {steps[t] * B * venv.num_robots / 1e6:.2f} M agent-steps/s")
+    ratio = steps[2] / steps[1]
+    print(f"2 threads / 1 thread: {ratio:.2f}")
+
+    out = np.zeros(4 * numba.config.NUMBA_NUM_THREADS)
+    numba.set_num_threads(1)
+    _arithmetic(out, 1)
+    start = time.perf_counter()
+    _arithmetic(out, 100_000)
+    per_sqrt = (time.perf_counter() - start) / (100_000 * out.shape[0])
+    work = max(1, int((1.0 / steps[1] - GAP) / (per_sqrt * out.shape[0])))
+
+    def peer():
+        _arithmetic(out, work)
+        until = time.perf_counter() + GAP
+        while time.perf_counter() < until:  # the Python between two steps
+            pass
+
+    calls = {t: _rate(peer, t) for t in (1, 2)}
+    ceiling = calls[2] / calls[1]
+    print(f"peer (arithmetic, {1e6 / calls[1]:.0f} us a call on 1 thread): 2 threads / 1 thread: "
+          f"{ceiling:.2f}")
+    print(f"step's ratio / peer's: {ratio / ceiling:.2f}")
 
 
 if __name__ == "__main__":

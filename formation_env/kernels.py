@@ -12,10 +12,9 @@ ends and autoresets between them.
 
 The environments run in parallel over the cores (numba ``prange``) when the batch is large
 enough (:data:`PARALLEL_MIN_ROBOTS`); each environment's numbers are computed by one thread
-in a fixed order, so they are the same bits for every thread count
-(``numba.set_num_threads``; :func:`threads` starts numba's threads waiting passively, and a
-forked process steps serially).  ``tests/test_kernels.py`` checks the equality with the numpy
-backend on every scenario feature.
+in a fixed order, so they are the same bits for every thread count (``numba.set_num_threads``;
+a forked process steps serially).  ``tests/test_kernels.py`` checks the equality with the
+numpy backend on every scenario feature.
 
 Caching: numba's cache of a function is invalidated by changes to its own file only, not to the
 files of the functions it calls, so the drivers are closures over a digest of the formula
@@ -554,27 +553,14 @@ def _after_fork():
 os.register_at_fork(after_in_child=_after_fork)
 
 
-_started = False
-
-
 def threads() -> int:
     """numba's thread count (``numba.set_num_threads``, ``NUMBA_NUM_THREADS``; default: all
-    cores), starting its threads if no one has yet.  They start with ``OMP_WAIT_POLICY=passive``
-    unless that variable is set: with numba's usual OpenMP layer, threads that spin while they
-    wait take the cores from other work (torch's threads, other processes), and a step then
-    waits for threads that do not run: 2 threads were 50 times slower than 1 on this loaded
-    machine.  The variable is restored at once, so only numba's OpenMP runtime sees it."""
-    global _started
-    if not _started:
-        _started = True
-        unset = "OMP_WAIT_POLICY" not in os.environ
-        if unset:
-            os.environ["OMP_WAIT_POLICY"] = "passive"
-        try:
-            numba.get_num_threads()  # loads the threading layer (reads the variable once)
-        finally:
-            if unset:
-                del os.environ["OMP_WAIT_POLICY"]
+    cores).  Their waiting is OpenMP's own (numba's usual layer): a thread spins a few ms on a
+    wait before it sleeps, so one step's region finds the other awake.  Threads that never
+    spin (``OMP_WAIT_POLICY=passive``, which this module set before) must be woken at every
+    step, which cost more than the second thread gave: 2 threads were 0.75x one thread at
+    B = 1024 on this 2-core VM (an empty region: 36-87 us, against ~2 us awake).  On cores
+    busy with other work (a learner), use one thread, or that variable (README, Limits)."""
     return numba.get_num_threads()
 
 
