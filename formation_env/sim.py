@@ -957,7 +957,7 @@ class Simulation:
         dt = self.dt
         events = self._events([(b, k * dt, k, z0, z1, l0, l1)
                                for b, k, z0, z1, l0, l1 in switches.tolist()])
-        if len(ended) and not (compiled and not self._disturbed):
+        if len(ended) and (self._disturbed or not compiled):
             missing = addresses[ended] == 0  # drawn one by one
             if self._disturbed:
                 u = drawn[ended]

@@ -529,6 +529,27 @@ def test_batched_one_pass_step_on_threads():
     assert ends > 100 and switches > 0
 
 
+def test_one_pass_step_extends_the_frame_table_a_step_needs():
+    """``kernels.step`` checks the frame table's rows before it changes anything; the step that
+    needs a row past the end extends the table and gives the numpy backend's bytes."""
+    envs = {b: formation_env.BatchedFormationEnv("paper", 2, backend=b)
+            for b in ("numba", "numpy")}
+    for venv in envs.values():
+        venv.reset(seed=3)
+    sim = envs["numba"].sim
+    rows = len(sim._frames_to(1))
+    for venv in envs.values():
+        venv.sim.steps[:] = [rows - 1, 5]  # env 0's next step has no row yet
+    out = {b: venv.step(np.full((2, 3, 2), 0.3, np.float32)) for b, venv in envs.items()}
+    assert len(sim._frames) > rows
+    for x, y in zip(out["numba"][:4], out["numpy"][:4], strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert out["numba"][4]["episode_step"].tolist() == [rows, 6]
+    sim.steps[0] = formation_env.sim.FRAME_TABLE_LIMIT
+    with pytest.raises(ValueError, match="FRAME_TABLE_LIMIT"):
+        envs["numba"].step(np.zeros((2, 3, 2), np.float32))
+
+
 def test_rules_the_one_pass_step_does_not_take_use_the_general_step():
     for rules in ({"leader_rule": "nearest_capable"}, {"slot_assignment": "min_travel"},
                     {"reform": "blend", "reform_time": 1.0}, {"reform": "planned"},
