@@ -128,7 +128,16 @@ class Simulation:
     ``leader (B,)`` int; ``slots (B, N)`` int, each robot's slot; ``offset_start``,
     ``offset_target (B, N, 2)`` and ``switch_time (B,)`` for the re-formation blend; the plant
     coefficients and disturbance parameters drawn at reset.
+
+    ``defer_plans`` (False; the leader-choice env sets it): under planned re-formation a zone
+    switch assigns the rule's leader and slots but does not plan the transition
+    (:meth:`_hold_plans`): a caller that then chooses the leader (:meth:`assign_leader`)
+    plans once, for its choice.  The placeholder gives the switch instant's offsets and rates
+    to the bit (see :meth:`_hold_plans`); the caller plans every held switch
+    (:meth:`assign_leader` or :meth:`_plan_reform`) before the next step.
     """
+
+    defer_plans = False
 
     def __init__(self, scenario: Scenario | str = "paper", num_envs: int = 1,
                  backend: str | None = None):
@@ -502,25 +511,7 @@ class Simulation:
         ``slots`` and ``offset_target``; with ``"exchange"`` the rule's slots stay.  A
         transition waits for a prior one still under way (:meth:`_interrupt_plans`): every
         robot's plan is delayed by its remaining time."""
-        frame = self.path_frame(envs)
-        speed = np.sqrt((frame.p[1] ** 2).sum(-1))  # (E,)
-        turn = np.zeros_like(speed) if frame.w is None else frame.w
-        start = self.offset_start[envs]
-        shapes = self.shape_offsets[self.active_zone[envs]]  # (E, N slots, 2)
-        # the slot offsets' cruise speeds: a slot at lateral offset y moves at V - w y on a turn
-        at_slot = speed[:, None] - turn[:, None] * shapes[..., 1]  # (E, N slots)
-        at_start = speed[:, None] - turn[:, None] * start[..., 1]  # (E, N robots)
-        pair_speed = np.maximum(np.minimum(at_start[:, :, None], at_slot[:, None]), 1e-3)
-        probe = reform.bounds_from_model(speed, self.scenario.model)
-        cost = reform.move_time_bound(shapes[:, None] - start[:, :, None], pair_speed,
-                                      probe.v_min[..., None] * pair_speed / speed[:, None, None],
-                                      probe.v_max[..., None], probe.max_heading)
-        if self.scenario.control.slot_assignment == "min_travel":  # the rule leaves freedom
-            leaders = self.leader[envs]
-            for e, b in enumerate(envs):
-                self.slots[b] = reform.assign_slots(cost[e], leaders[e],
-                                                    self.slots[b, leaders[e]])
-            self.offset_target[envs] = np.take_along_axis(shapes, self.slots[envs][..., None], 1)
+        speed, turn, start, at_start, at_slot = self._reform_slots(envs)
         target = self.offset_target[envs]
         slot_speed = np.maximum(np.minimum(at_start, np.take_along_axis(
             at_slot, self.slots[envs], 1)), 1e-3)  # (E, N): the slower of start and target
@@ -543,6 +534,49 @@ class Simulation:
         self.reform_windows[envs] = lag[..., None, None] + scale[..., None, None] * windows
         self.reform_duration[envs] = total
         self._plan_origin()[envs] = start
+
+    def _hold_plans(self, envs):
+        """At a switch of environments ``envs`` whose leader is still to be chosen
+        (``defer_plans``): the slots as :meth:`_plan_reform` deals them, and in place of the
+        plan a placeholder, each moving robot's transition of 1 s over the whole window.  At the
+        switch instant (elapsed time 0) every plan, this one too, gives each robot its start
+        offset and zero rates, to the bit (each axis's progress and its rates are +0 there for
+        any window starting at or after the switch, and a robot moves under a plan exactly
+        when its start and target differ), so the evaluation of the step that entered the zone
+        is that of the planned transition; it must be planned before the next step."""
+        _, _, start, _, _ = self._reform_slots(envs)
+        moves = np.abs(self.offset_target[envs] - start).max(-1) > 0.0
+        self.reform_duration[envs] = np.where(moves, 1.0, 0.0)
+        self.reform_windows[envs] = [0.0, 1.0]
+        self._plan_origin()[envs] = start
+
+    def _reform_slots(self, envs):
+        """:meth:`_plan_reform`'s slots (``min_travel``: dealt by the least squared move
+        times, into ``slots`` and ``offset_target``; ``exchange``: the rule's) and what it plans
+        with: each environment's ``speed`` and ``turn (E,)``, the ``start`` offsets
+        ``(E, N, 2)``, and the cruise speeds at the robots' starts and at the shape's slots
+        ``(E, N)``."""
+        frame = self.path_frame(envs)
+        speed = np.sqrt((frame.p[1] ** 2).sum(-1))  # (E,)
+        turn = np.zeros_like(speed) if frame.w is None else frame.w
+        start = self.offset_start[envs]
+        shapes = self.shape_offsets[self.active_zone[envs]]  # (E, N slots, 2)
+        # the slot offsets' cruise speeds: a slot at lateral offset y moves at V - w y on a turn
+        at_slot = speed[:, None] - turn[:, None] * shapes[..., 1]  # (E, N slots)
+        at_start = speed[:, None] - turn[:, None] * start[..., 1]  # (E, N robots)
+        if self.scenario.control.slot_assignment == "min_travel":  # the rule leaves freedom
+            pair_speed = np.maximum(np.minimum(at_start[:, :, None], at_slot[:, None]), 1e-3)
+            probe = reform.bounds_from_model(speed, self.scenario.model)
+            cost = reform.move_time_bound(
+                shapes[:, None] - start[:, :, None], pair_speed,
+                probe.v_min[..., None] * pair_speed / speed[:, None, None],
+                probe.v_max[..., None], probe.max_heading)
+            leaders = self.leader[envs]
+            for e, b in enumerate(envs):
+                self.slots[b] = reform.assign_slots(cost[e], leaders[e],
+                                                    self.slots[b, leaders[e]])
+            self.offset_target[envs] = np.take_along_axis(shapes, self.slots[envs][..., None], 1)
+        return speed, turn, start, at_start, at_slot
 
     def path_frame(self, ids=slice(None)) -> formation.PathFrame:
         """The leader path's frame at the envs' current times."""
@@ -741,7 +775,7 @@ class Simulation:
         self.switch_time[envs] = self.time[envs]
         self.active_zone[envs] = new_zones
         new_leaders = self.rule_leaders(ctl.leader_rule, envs)
-        self._assign(envs, new_leaders)
+        self._assign(envs, new_leaders, plan=not self.defer_plans)
         return self._events(envs, self.time[envs], self.steps[envs], old_zones, new_zones,
                             old_leaders, new_leaders)
 
@@ -765,15 +799,16 @@ class Simulation:
             raise ValueError(f"new_leader: expected 0..{self.num_robots - 1}, got {new_leader}")
         self._assign(envs, leaders.astype(np.int64))
 
-    def _assign(self, envs, new_leaders):
+    def _assign(self, envs, new_leaders, plan=True):
         """``new_leaders`` lead environments ``envs`` after their last switch; the others take
-        slots by the scenario's ``slot_assignment``."""
+        slots by the scenario's ``slot_assignment``.  Planned re-formations are planned
+        (:meth:`_plan_reform`), or with ``plan=False`` held (:meth:`_hold_plans`)."""
         slots = self.candidate_slots(envs, new_leaders[:, None])[:, 0]
         self.leader[envs] = new_leaders
         self.slots[envs] = slots
         self.offset_target[envs] = self.shape_offsets[self.active_zone[envs][:, None], slots]
         if self.scenario.control.reform == "planned":
-            self._plan_reform(envs)
+            (self._plan_reform if plan else self._hold_plans)(envs)
 
     # --- leader choice: where the slots are, who would go where, and the rules -------------------
 

@@ -388,3 +388,72 @@ def test_compiled_segments_apply_where_they_can():
     # beyond the path-frame table's steps the Python loop runs
     long = LeaderSelectVecEnv("paper", 1, seed=0, max_cycles=10**7)
     assert not long.compiled_segments
+
+
+def _decisions(defer, scenario, num_envs, steps, seed=7, **kwargs):
+    """Every result of ``steps`` decisions (random and rule choices alternating), the state
+    after each, and the planner's calls: ``(inputs, plan)`` of each ``reform.plan``."""
+    from formation_env import reform
+
+    calls, plan = [], reform.plan
+
+    def recording(*args, **kw):
+        out = plan(*args, **kw)
+        calls.append((args, out))
+        return out
+
+    reform.plan = recording
+    try:
+        venv = LeaderSelectVecEnv(scenario, num_envs, seed=seed, **kwargs)
+        venv.sim.defer_plans = defer
+        rng = np.random.default_rng(seed)
+        out, per_step = [venv.reset()], []
+        for k in range(steps):
+            pending = int(venv._pending.sum())
+            before = len(calls)
+            actions = (venv.rule_actions("nearest_capable") if k % 2
+                       else rng.integers(0, venv.num_robots, num_envs))
+            out.append(venv.step(actions))
+            sim = venv.sim
+            out.append([a.copy() for a in (sim.state, sim.time, sim.leader, sim.slots)])
+            per_step.append((pending, calls[before:]))
+    finally:
+        reform.plan = plan
+    return _leaves(out, []), per_step
+
+
+@pytest.mark.parametrize("scenario, num_envs, steps, kwargs", [
+    ("six_robots", 5, 8, {}),  # interrupted plans, a circle
+    ("six_robots", 4, 6, dict(max_cycles=500, start_jitter=0.3, backend="numpy")),
+])
+def test_a_decision_is_planned_once_with_the_numbers_of_planning_twice(scenario, num_envs, steps,
+                                                                       kwargs):
+    # the decision env plans a zone entry's transition once, for the leader chosen
+    # (Simulation.defer_plans); planning first for the rule's leader, as a plain switch does,
+    # gives the same observations, rewards, flags, infos and states byte for byte, and the same
+    # plan bits for the chosen leader
+    (once, calls_once), (twice, calls_twice) = (
+        _decisions(defer, scenario, num_envs, steps, **kwargs) for defer in (True, False))
+    assert len(once) == len(twice) > 100
+    for k, (a, b) in enumerate(zip(once, twice)):
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), k
+    decided = 0
+    for (pending, one), (_, two) in zip(calls_once, calls_twice):
+        if not pending:
+            continue
+        decided += pending
+        # assign_leader's plan: the first call of the step with deferral, the last decision's
+        # second one without (a switch plans for the rule's leader first)
+        rows = len(one[0][0][0])
+        assert rows == pending  # one planned row per decision (no two cases alike here)
+        chosen = [c for c in two if len(c[0][0]) == rows and np.array_equal(
+            c[0][0], one[0][0][0])]
+        assert chosen, "the chosen leader's plan is among the twice-planning run's calls"
+        for a, b in zip(one[0][1], chosen[-1][1]):
+            assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    assert decided >= num_envs * (steps - 1)
+    # planner rows: one per decision with deferral (plus any entry at an episode's end),
+    # about two without
+    rows_once = sum(len(c[0][0]) for _, cs in calls_once for c in cs)
+    rows_twice = sum(len(c[0][0]) for _, cs in calls_twice for c in cs)
+    assert rows_once <= decided + num_envs and rows_twice >= rows_once + decided // 2

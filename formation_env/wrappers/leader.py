@@ -193,6 +193,9 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         from formation_env.sim import Simulation
 
         self.sim = Simulation(scenario, num_envs, self._backend)
+        # a zone entry's transition is planned once, for the leader chosen (assign_leader), not
+        # first for the rule's (the same numbers: Simulation._hold_plans)
+        self.sim.defer_plans = True
         self.scenario, self.dt = scenario, self.sim.dt
         self.policy = ReferencePolicy(self.sim, backend=self.sim.backend)
         self.max_cycles = scenario.max_steps if self._max_cycles is None else self._max_cycles
@@ -296,7 +299,15 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
             decided = status[entered] == segment_kernels.DECISION
             if decided.any():
                 self._decide(entered[decided], old_leaders[decided])
+            self._plan_held(entered[~decided])
         return self._segments(*stats)
+
+    def _plan_held(self, ids):
+        """Plan the held transitions (``Simulation.defer_plans``) of environments ``ids``, which
+        entered a zone and ended there (no decision follows), for the rule's leader: the
+        simulation is left as a switch without deferral leaves it."""
+        if len(ids) and self.sim.scenario.control.reform == "planned":
+            self.sim._plan_reform(ids)
 
     def _segments(self, reward, fe_sum, steps, held_steps, last_above, final_fe, min_sep, hit,
                   terminated, truncated):
@@ -344,6 +355,7 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
                 old_leaders[b] = e["old_leader"]
                 if not ended[b]:
                     held[b] = False
+            self._plan_held(np.array([e["env"] for e in events if ended[e["env"]]], dtype=int))
             np.subtract(reward, cost, out=reward, where=driving)
             np.add(fe_sum, fe, out=fe_sum, where=driving)
             np.minimum(min_sep, sep, out=min_sep, where=driving)
