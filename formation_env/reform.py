@@ -299,14 +299,38 @@ def reference_profile(start, target, windows, T, base, d, tau, turn=None):
     return formation.unicycle_reference(c0, c1, c2, c3, d), c0, rigid
 
 
+@ops.elementwise(inline=False)
+def _point(sx, sy, tx, ty, x0, x1, y0, y1, T, bx, by, w, turning, tau, d):
+    """One robot's reference point and axle midpoint ``(px, py, cx, cy)`` at fraction ``tau``
+    of its plan of duration ``T`` from offset ``(sx, sy)`` to ``(tx, ty)``, its axes moving
+    over the windows ``[x0, x1]`` and ``[y0, y1]``, the frame moving at ``(bx, by)`` and, if
+    ``turning``, turning at ``w``: :func:`reference_profile`'s pose (the same numbers, per
+    element; :func:`_reference_points` on arrays, the compiled planner per robot)."""
+    wx = ops.select(x1 > x0, x1 - x0, 1.0)  # (axis_profile: unset windows, any width)
+    wy = ops.select(y1 > y0, y1 - y0, 1.0)
+    s_x, r_x, _, _ = _progress((tau - x0) / wx, RAMP)
+    s_y, r_y, _, _ = _progress((tau - y0) / wy, RAMP)
+    r_x, r_y = r_x / wx, r_y / wy
+    gx, gy = tx - sx, ty - sy
+    cx, cy = sx + s_x * gx, sy + s_y * gy
+    vx = ops.select(turning, bx - w * cy, bx + 0.0 * cx)
+    vy = ops.select(turning, by + w * cx, by + 0.0 * cy)
+    Tn = np.maximum(T, 1e-9)
+    vx, vy = vx + r_x * gx / Tn, vy + r_y * gy / Tn
+    cos, sin = formation.unit_tangent(vx, vy)
+    px, py = formation.reference_point(cx, cy, cos, sin, d)
+    return px, py, cx, cy
+
+
 def _reference_points(start, target, windows, T, base, d, tau, turn=None):
     """``(point, c0)``: the reference points ``pose[..., :2]`` of :func:`reference_profile`
-    (the same numbers) and the axle-midpoint curve, without the rates."""
-    Tn = np.maximum(T, 1e-9)[..., None]
-    c0, rigid, (s1, _, _), gap = _curve(start, target, windows, tau, base, turn)
-    c1 = rigid + s1 * gap / Tn
-    cos, sin = formation.unit_tangent(c1[..., 0], c1[..., 1])
-    return np.stack(formation.reference_point(c0[..., 0], c0[..., 1], cos, sin, d), -1), c0
+    (the same numbers) and the axle-midpoint curve, without the rates (:func:`_point`)."""
+    w = 0.0 if turn is None else np.asarray(turn, dtype=float)[..., None]
+    px, py, cx, cy = _point(start[..., 0], start[..., 1], target[..., 0], target[..., 1],
+                            windows[..., 0, 0], windows[..., 0, 1], windows[..., 1, 0],
+                            windows[..., 1, 1], T, base[..., 0], base[..., 1], w,
+                            turn is not None, tau, d)
+    return np.stack([px, py], -1), np.stack([cx, cy], -1)
 
 
 def _feasible(rigid, frame, rates, T, bounds, nominal):
@@ -318,6 +342,10 @@ def _feasible(rigid, frame, rates, T, bounds, nominal):
     (the same booleans as all at once)."""
     Tn = np.maximum(T, 1e-9)[..., None]
     g1, g2, g3 = rates
+    if _kernels is not None and all(np.ndim(x) == 0 for x in (
+            bounds.max_torque, nominal.mbar_v, nominal.mbar_w, nominal.coriolis,
+            nominal.wheel_radius, nominal.half_axle)):
+        return _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal)
     c1 = rigid + g1 / Tn
     c2, c3 = g2 / Tn**2, g3 / Tn**3
     v, w, dv, dw = formation.reference_rates(c1[..., 0], c1[..., 1], c2[..., 0], c2[..., 1],
@@ -332,6 +360,32 @@ def _feasible(rigid, frame, rates, T, bounds, nominal):
         heading = np.abs(np.angle(np.exp(1j * (pose - frame.reshape(G, -1)[:, rows]))))
         ok.ravel()[rows] = (heading <= bounds.max_heading).all(0)
     return ok
+
+
+def _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal):
+    """:func:`_feasible` with its speed, turn-rate and torque bounds compiled
+    (:mod:`formation_env.reform_kernels`, each move until a bound fails) and the heading's
+    ``arctan2`` numpy's, where those hold: the same booleans."""
+    G, U = rigid.shape[:2]
+    flat = [np.ascontiguousarray(a.reshape(G, U, 2), dtype=float) for a in (rigid, *rates)]
+    Tn = Tn.reshape(U)
+    per = [np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=float).reshape(-1), (U,)))
+           for f in (bounds.v_min, bounds.v_max, bounds.max_turn_rate)]
+    n = nominal
+    every = np.arange(U)
+    cheap = np.zeros(U, dtype=bool)
+    _kernels._cheap_bounds(*flat, Tn, Tn**2, Tn**3, *per, float(bounds.max_torque),
+                           float(n.mbar_v), float(n.mbar_w), float(n.coriolis),
+                           float(n.wheel_radius), float(n.half_axle), _coarse_first(G), every,
+                           cheap)
+    ok = cheap.copy()
+    rows = np.flatnonzero(cheap)  # the moves whose other bounds hold: their headings
+    if len(rows):
+        c1 = flat[0][:, rows] + flat[1][:, rows] / Tn[rows, None]
+        pose = np.arctan2(c1[..., 1], c1[..., 0])
+        heading = np.abs(np.angle(np.exp(1j * (pose - frame.reshape(G, U)[:, rows]))))
+        ok[rows] = (heading <= bounds.max_heading).all(0)
+    return ok.reshape(U, 1)
 
 
 def _separation(points, c0):
@@ -372,6 +426,13 @@ def stagger(start, target, windows, move, base, d, clearance, turn=None, samples
     square, sqrt being monotone)."""
     R, n = move.shape
     delay = np.zeros((R, n))
+    turns = np.zeros(R) if turn is None else np.asarray(turn, dtype=float)
+    arrays = [np.ascontiguousarray(a, dtype=float) for a in (start, target, windows, move,
+                                                              base, turns)]
+    if _kernels is not None and all(np.isfinite(a).all() for a in arrays):
+        _kernels._stagger(*arrays, turn is not None, float(d), float(clearance), int(samples),
+                          DELAYS, np.array(SEGMENT), _coarse_first(samples), delay)
+        return delay
     longest = move.max(-1) if n else np.zeros(R)
     live = np.flatnonzero(longest > 0.0) if n >= 2 else np.zeros(0, int)
     step = max(1, _STAGGER_CHUNK // max(n, 1))
@@ -591,18 +652,74 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     duration = np.concatenate([own, synced, staggered])  # (3P, E, N)
     windows = np.concatenate([windows, windows, lag + scale * windows])
     total = duration.max(-1)  # (3P, E)
+    chosen = _choose(start, target, windows, duration, total, np.broadcast_to(base, (E, N, 2)),
+                     bounds, d, turn)
+    if chosen is not None:
+        best, separation = chosen
+        e = np.arange(E)
+        return Plan(duration[best, e], windows[best, e], separation, best)
     # every robot on one time grid over the longest duration
     t = GRID[:, None, None, None] * total[..., None]
     frac = np.where(duration > 0.0, t / np.maximum(duration, 1e-9), 1.0)
     points, c0 = _reference_points(start, target, windows, duration, base, d,
                                    np.minimum(frac, 1.0), turn)
     separation = _separation(points, c0)  # (3P, E)
-    clear = separation >= bounds.clearance
-    near = separation >= bounds.min_clearance
-    # clear plans by total duration; then the plans that keep min_clearance, by duration;
-    # otherwise by separation (then duration)
+    e = np.arange(E)
+    best = _best(separation, total, bounds.clearance, bounds.min_clearance)
+    return Plan(duration[best, e], windows[best, e], separation[best, e], best)
+
+
+def _best(separation, total, clearance, min_clearance):
+    """The candidates chosen ``(E,)``: the clear ones (``separation >= clearance``) by total
+    duration; then those that keep ``min_clearance``, by duration; otherwise by separation
+    (then duration)."""
+    clear = separation >= clearance
+    near = separation >= min_clearance
     score = np.where(clear, total, np.where(near, 1e4 + total,
                                             1e6 - separation * 1e3 + total * 1e-3))
-    best = np.argmin(score, 0)
-    e = np.arange(E)
-    return Plan(duration[best, e], windows[best, e], separation[best, e], best)
+    return np.argmin(score, 0)
+
+
+def _coarse_first(samples):
+    """The indices ``0 .. samples - 1`` coarse to fine (every 32nd, then the 16th between,
+    ...): the order the compiled loops visit a time grid in, so that a close approach is met
+    early (the least distance is the same in any order)."""
+    order, seen = [], set()
+    for stride in (32, 16, 8, 4, 2, 1):
+        for g in range(0, samples, stride):
+            if g not in seen:
+                seen.add(g)
+                order.append(g)
+    return np.array(order, dtype=np.int64)
+
+
+def _choose(start, target, windows, duration, total, base, bounds, d, turn):
+    """The compiled form of :func:`_plan`'s choice (:mod:`formation_env.reform_kernels`): the
+    chosen candidates ``(E,)`` and their separations, the same numbers as :func:`_best` of
+    every candidate's :func:`_separation`, or None where the loops do not apply (non-finite
+    inputs)."""
+    C, E = total.shape
+    turns = np.zeros(E) if turn is None else np.asarray(turn, dtype=float)
+    arrays = [np.ascontiguousarray(a, dtype=float) for a in (start, target, windows, duration,
+                                                              total, base, turns)]
+    if _kernels is None or not all(np.isfinite(a).all() for a in arrays):
+        return None
+    clearance = np.broadcast_to(np.asarray(bounds.clearance, dtype=float), (E,))
+    least = np.broadcast_to(np.asarray(bounds.min_clearance, dtype=float), (E,))
+    best, separation = np.zeros(E, dtype=np.int64), np.full((C, E), np.nan)
+    *arrays, turns = arrays
+    _kernels._choose(*arrays, turns, turn is not None, float(d), GRID, np.array(SEGMENT),
+                     _coarse_first(len(GRID)), np.ascontiguousarray(clearance),
+                     np.ascontiguousarray(least), best, separation)
+    rest = np.flatnonzero(best < 0)  # every candidate's separation computed: as numpy chooses
+    if len(rest):
+        best[rest] = _best(separation[:, rest], total[:, rest], clearance[rest], least[rest])
+    return best, separation[best, np.arange(E)]
+
+
+try:  # the compiled loops of stagger and of the choice (numba, the ``fast`` extra)
+    from formation_env import reform_kernels as _kernels
+except ModuleNotFoundError as exc:
+    if exc.name.partition(".")[0] not in ("numba", "llvmlite"):
+        raise
+    _kernels = None

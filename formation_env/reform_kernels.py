@@ -1,0 +1,314 @@
+"""Compiled loops of the re-formation planner (numba): :func:`formation_env.reform.stagger` and
+the choice among :func:`formation_env.reform.plan`'s candidates, the same bits as their numpy
+forms (``tests/test_reform.py`` replays the recorded plans through both).
+
+Nothing here is a formula: a robot's reference point and axle midpoint are
+:func:`formation_env.reform._point` (the ``ops.elementwise`` formula the numpy forms evaluate
+on arrays), the points between them are ``c0 + f (point - c0)`` for ``f`` in
+:data:`reform.SEGMENT`, distances are compared squared (``0 + dx^2 + dy^2``, the numpy forms'
+order) and the square root comes after the least (sqrt being rounded correctly and monotone),
+so the loops give the numpy forms' numbers in any order.  What the loops add is work left
+undone: a candidate's least distance is computed only until it is known to be below the
+clearance where only that matters (the planner's choice is the clear candidate of least total
+duration, tried in that order; stagger's delays, tried from the shortest), and exactly where
+its value is used (a plan's separation, the most separated delay or candidate when none keeps
+clear).  Rows (environments, patterns) are independent.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from formation_env import control, formation, ops, reform
+
+_point = reform._point
+
+
+@numba.njit(nogil=True, inline="always")
+def _nan_min(least, value):
+    """``np.minimum(least, value)`` of numbers (NaN propagates)."""
+    return value if (value < least or value != value) else least
+
+
+@numba.njit(nogil=True)
+def _least_gap(ax, ay, bx, by, bound, order):
+    """The least distance between points ``a[p]`` and ``b[p]`` (rows of one robot's
+    points) over every ``p`` (taken in ``order``), or, as soon as it is below ``bound``, a
+    number below it."""
+    least = np.inf
+    for p in order:
+        dx, dy = ax[p] - bx[p], ay[p] - by[p]
+        g2 = 0.0 + dx * dx
+        g2 = g2 + dy * dy
+        if g2 < least or g2 != g2:
+            least = g2
+            if math.sqrt(least) < bound or least != least:
+                return math.sqrt(least)
+    return math.sqrt(least)
+
+@numba.njit(nogil=True)
+def _robot_points(r, i, begin, start, target, windows, move, base, turn, turning, d, t,
+                  segment, out_x, out_y):
+    """Robot ``i`` of row ``r`` starting ``begin`` seconds late: its segment points over the
+    grid ``t`` into ``out_x, out_y`` ``(len(segment) * G,)`` (stagger's layout).  Before its
+    start and after its end it stands still: the point of progress 0 or 1, computed once."""
+    G = t.shape[0]
+    m = move[r, i]
+    ends = np.full(8, np.nan)  # the points at progress 0 and 1, once computed
+    for g in range(G):
+        v = (t[g] - begin) / max(m, 1e-9)
+        v = v if v > 0.0 else 0.0  # np.clip(v, 0, 1)
+        v = v if v < 1.0 else 1.0
+        frac = v if m > 0.0 else 1.0
+        end = 0 if frac == 0.0 else (4 if frac == 1.0 else -1)
+        if end >= 0 and ends[end] == ends[end]:
+            px, py, cx, cy = ends[end], ends[end + 1], ends[end + 2], ends[end + 3]
+        else:
+            px, py, cx, cy = _point(
+                start[r, i, 0], start[r, i, 1], target[r, i, 0], target[r, i, 1],
+                windows[r, i, 0, 0], windows[r, i, 0, 1], windows[r, i, 1, 0],
+                windows[r, i, 1, 1], m, base[r, i, 0], base[r, i, 1], turn[r], turning, frac,
+                d)
+            if end >= 0:
+                ends[end], ends[end + 1], ends[end + 2], ends[end + 3] = px, py, cx, cy
+        ax, ay = px - cx, py - cy
+        for k in range(segment.shape[0]):
+            f = segment[k]
+            out_x[k * G + g] = cx + f * ax
+            out_y[k * G + g] = cy + f * ay
+
+
+@numba.njit(nogil=True)
+def _separation(c, e, start, target, windows, duration, total, base, turn, turning, d,
+               grid, segment, bound, cx, cy, ax, ay, order):
+    """The least distance of candidate ``c`` of row ``e`` (``reform._separation`` of its
+    points over the grid, its instants taken in ``order``), or, as soon as it is below
+    ``bound``, a number below it."""
+    N = duration.shape[2]
+    least = np.inf
+    done = np.zeros(N, np.bool_)  # robots whose point at the end of their move is in ends
+    ends = np.empty((N, 4))
+    for g in order:
+        tg = grid[g] * total[c, e]
+        for i in range(N):
+            T = duration[c, e, i]
+            frac = tg / max(T, 1e-9) if T > 0.0 else 1.0
+            tau = frac if (frac < 1.0 or frac != frac) else 1.0  # np.minimum(frac, 1)
+            if tau == 1.0 and done[i]:  # after its move: where it ended
+                px, py, x, y = ends[i, 0], ends[i, 1], ends[i, 2], ends[i, 3]
+            else:
+                px, py, x, y = _point(
+                    start[e, i, 0], start[e, i, 1], target[e, i, 0], target[e, i, 1],
+                    windows[c, e, i, 0, 0], windows[c, e, i, 0, 1], windows[c, e, i, 1, 0],
+                    windows[c, e, i, 1, 1], T, base[e, i, 0], base[e, i, 1], turn[e],
+                    turning, tau, d)
+                if tau == 1.0:
+                    done[i] = True
+                    ends[i, 0], ends[i, 1], ends[i, 2], ends[i, 3] = px, py, x, y
+            cx[i], cy[i], ax[i], ay[i] = x, y, px - x, py - y
+        for k in range(segment.shape[0]):
+            f = segment[k]
+            for i in range(N):
+                xi, yi = cx[i] + f * ax[i], cy[i] + f * ay[i]
+                for j in range(i + 1, N):
+                    dx = xi - (cx[j] + f * ax[j])
+                    dy = yi - (cy[j] + f * ay[j])
+                    g2 = 0.0 + dx * dx
+                    g2 = g2 + dy * dy
+                    if g2 < least or g2 != g2:
+                        least = g2
+                        if math.sqrt(least) < bound or least != least:
+                            return math.sqrt(least)
+    return math.sqrt(least)
+
+def _make(digest):
+    @numba.njit(cache=True, nogil=True)
+    def cheap_bounds(rigid, g1, g2, g3, Tn, Tn2, Tn3, v_min, v_max, max_turn_rate, max_torque,
+                     mbar_v, mbar_w, coriolis, wheel_radius, half_axle, order, rows, ok):
+        """``reform._feasible``'s speed, turn-rate and torque bounds of the moves ``rows``
+        into ``ok`` (the heading is numpy's): ``rigid, g1, g2, g3 (G, U, 2)`` (the frame's
+        velocity and the duration-free rates), ``Tn, Tn2, Tn3 (U,)`` the duration and its
+        powers (numpy's), per-move bounds ``(U,)``; the grid instants in ``order``, each move
+        until one fails."""
+        assert digest
+        for q in range(rows.shape[0]):
+            u = rows[q]
+            good = True
+            for g in order:
+                x1 = rigid[g, u, 0] + g1[g, u, 0] / Tn[u]
+                y1 = rigid[g, u, 1] + g1[g, u, 1] / Tn[u]
+                v, w, dv, dw = formation.reference_rates(
+                    x1, y1, g2[g, u, 0] / Tn2[u], g2[g, u, 1] / Tn2[u], g3[g, u, 0] / Tn3[u],
+                    g3[g, u, 1] / Tn3[u])
+                right, left = control.wheel_torques(dv, dw, w, mbar_v, mbar_w, coriolis,
+                                                    wheel_radius, half_axle)
+                if not (v >= v_min[u] and v <= v_max[u] and abs(w) <= max_turn_rate[u]
+                        and abs(right) <= max_torque and abs(left) <= max_torque):
+                    good = False
+                    break
+            ok[q] = good
+
+    @numba.njit(cache=True, nogil=True)
+    def stagger(start, target, windows, move, base, turn, turning, d, clearance, samples,
+                delays, segment, order, delay):
+        """:func:`formation_env.reform.stagger` into ``delay (R, N)`` (zeros given)."""
+        assert digest  # the sources' digest: in the closure, so in numba's cache key
+        R, n = move.shape
+        K, S = delays.shape[0], segment.shape[0]
+        P = S * samples
+        t = np.empty(samples)
+        cand = np.empty(K)
+        first_x, first_y = np.empty((n, P)), np.empty((n, P))
+        held_x, held_y = np.empty((n, P)), np.empty((n, P))
+        mine_x, mine_y = np.empty((K, P)), np.empty((K, P))
+        low = np.empty(K)
+        chosen = np.empty(n, np.int64)
+        porder = np.empty(P, np.int64)  # the grid instants in order, each with its segment
+        for q in range(samples):
+            for k in range(S):
+                porder[q * S + k] = k * samples + order[q]
+        for r in range(R):
+            if n < 2:
+                continue
+            longest = move[r, 0]
+            for i in range(1, n):
+                longest = max(longest, move[r, i])
+            if not longest > 0.0:
+                continue
+            for k in range(K):
+                cand[k] = delays[k] * longest
+            stop = longest + cand[K - 1]
+            step = stop / (samples - 1)
+            for g in range(samples):
+                t[g] = g * step
+            t[samples - 1] = stop
+            for i in range(n):
+                _robot_points(r, i, cand[0], start, target, windows, move, base, turn, turning,
+                             d, t, segment, first_x[i], first_y[i])
+                held_x[i, :] = first_x[i, :]
+                held_y[i, :] = first_y[i, :]
+                chosen[i] = 0 if move[r, i] <= 0.0 else -1
+            rank = np.argsort(-move[r], kind="mergesort")  # stable: the longest move first
+            for q in range(n):
+                i = rank[q]
+                if not move[r, i] > 0.0:
+                    continue
+                some = False
+                for j in range(n):
+                    some = some or chosen[j] >= 0
+                if not some:
+                    chosen[i] = 0
+                    continue
+                # at no delay, against every robot placed (at its delay)
+                near = np.inf
+                for j in range(n):
+                    if chosen[j] >= 0:
+                        near = _nan_min(near, _least_gap(first_x[i], first_y[i], held_x[j],
+                                                         held_y[j], clearance, porder))
+                        if not near >= clearance:
+                            break
+                if near >= clearance:
+                    chosen[i] = 0
+                    continue
+                low[0] = near  # each delay's least distance, or a number above it
+                mine_x[0, :] = first_x[i, :]
+                mine_y[0, :] = first_y[i, :]
+                pick = -1
+                for k in range(1, K):  # the least delay that keeps clear
+                    _robot_points(r, i, cand[k], start, target, windows, move, base, turn,
+                                  turning, d, t, segment, mine_x[k], mine_y[k])
+                    near = np.inf
+                    for j in range(n):
+                        if chosen[j] >= 0:
+                            near = _nan_min(near, _least_gap(mine_x[k], mine_y[k], held_x[j],
+                                                             held_y[j], clearance, porder))
+                            if not near >= clearance:
+                                break
+                    low[k] = near
+                    if near >= clearance:
+                        pick = k
+                        break
+                if pick < 0:  # none: the delay that keeps farthest (np.argmax: the first)
+                    most = -np.inf
+                    for k in range(K - 1, -1, -1):  # each before the last best: ties win
+                        if low[k] < most:  # its least is below already
+                            continue
+                        near = np.inf
+                        for j in range(n):
+                            if chosen[j] >= 0:
+                                near = _nan_min(near, _least_gap(mine_x[k], mine_y[k],
+                                                                 held_x[j], held_y[j], most,
+                                                                 porder))
+                                if not near >= most:
+                                    break
+                        if near >= most:  # computed to the end: exact
+                            most, pick = near, k
+                chosen[i] = pick
+                if pick > 0:
+                    held_x[i, :] = mine_x[pick, :]
+                    held_y[i, :] = mine_y[pick, :]
+            for i in range(n):
+                delay[r, i] = cand[chosen[i]]
+
+    @numba.njit(cache=True, nogil=True)
+    def choose(start, target, windows, duration, total, base, turn, turning, d, grid, segment,
+               order, clearance, min_clearance, best, sep):
+        """For each row ``e``, ``reform._best`` of the candidates' separations into
+        ``best[e]`` and the chosen one's separation into ``sep[best[e], e]``: the clear
+        candidate (``>= clearance[e]``) of least total duration (the first of equal ones),
+        else the first of those that keep ``min_clearance[e]`` by their score ``1e4 + total``;
+        separations are computed only as far as that needs.  Where neither exists (or the
+        totals are too long for those scores to order the tiers), ``best[e] = -1`` and every
+        candidate's separation is in ``sep[:, e]``."""
+        assert digest
+        C, E, N = duration.shape
+        cx, cy, ax, ay = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+        low = np.empty(C)  # each candidate's separation, or a number above it below clearance
+        near_score = np.empty(C)
+        for e in range(E):
+            best[e] = -1
+            longest = total[0, e]
+            for c in range(C):
+                longest = max(longest, total[c, e])
+                near_score[c] = 1e4 + total[c, e]
+            # every clear score (total) is below every near one (1e4 + total), and those below
+            # every other (1e6 - 1e3 separation + total / 1e3, separation < min_clearance)
+            if longest < 1e4 and 1e4 + longest < 1e6 - 1e3 * min_clearance[e]:
+                for c in np.argsort(total[:, e], kind="mergesort"):
+                    low[c] = _separation(c, e, start, target, windows, duration, total, base,
+                                         turn, turning, d, grid, segment, clearance[e], cx, cy,
+                                         ax, ay, order)
+                    if low[c] >= clearance[e]:
+                        best[e], sep[c, e] = c, low[c]
+                        break
+                if best[e] >= 0:
+                    continue
+                for c in np.argsort(near_score, kind="mergesort"):
+                    if low[c] < min_clearance[e]:  # below it already
+                        continue
+                    s = _separation(c, e, start, target, windows, duration, total, base,
+                                    turn, turning, d, grid, segment, min_clearance[e], cx, cy,
+                                    ax, ay, order)
+                    if s >= min_clearance[e]:
+                        best[e], sep[c, e] = c, s
+                        break
+                if best[e] >= 0:
+                    continue
+            for c in range(C):
+                sep[c, e] = _separation(c, e, start, target, windows, duration, total, base,
+                                        turn, turning, d, grid, segment, -np.inf, cx, cy, ax,
+                                        ay, order)
+
+    return stagger, choose, cheap_bounds
+
+
+# numba's cache of a function sees changes to its own file only: the loops are closures over a
+# digest of the formula sources they compile in (as segment_kernels' are)
+_SOURCES = int.from_bytes(hashlib.sha256(b"".join(
+    Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7], "little")
+_stagger, _choose, _cheap_bounds = _make(_SOURCES)
