@@ -310,5 +310,6 @@ def _make(digest):
 # numba's cache of a function sees changes to its own file only: the loops are closures over a
 # digest of the formula sources they compile in (as segment_kernels' are)
 _SOURCES = int.from_bytes(hashlib.sha256(b"".join(
-    Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7], "little")
+    Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7],
+    "little")
 _stagger, _choose, _cheap_bounds = _make(_SOURCES)
