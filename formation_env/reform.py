@@ -372,12 +372,11 @@ def _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal):
     per = [np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=float).reshape(-1), (U,)))
            for f in (bounds.v_min, bounds.v_max, bounds.max_turn_rate)]
     n = nominal
-    every = np.arange(U)
     cheap = np.zeros(U, dtype=bool)
-    _kernels._cheap_bounds(*flat, Tn, Tn**2, Tn**3, *per, float(bounds.max_torque),
-                           float(n.mbar_v), float(n.mbar_w), float(n.coriolis),
-                           float(n.wheel_radius), float(n.half_axle), _coarse_first(G), every,
-                           cheap)
+    _kernels.run(_kernels._cheap_bounds, U, *flat, Tn, Tn**2, Tn**3, *per,
+                 float(bounds.max_torque), float(n.mbar_v), float(n.mbar_w),
+                 float(n.coriolis), float(n.wheel_radius), float(n.half_axle),
+                 _coarse_first(G), cheap)
     ok = cheap.copy()
     rows = np.flatnonzero(cheap)  # the moves whose other bounds hold: their headings
     if len(rows):
@@ -430,8 +429,9 @@ def stagger(start, target, windows, move, base, d, clearance, turn=None, samples
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (start, target, windows, move,
                                                               base, turns)]
     if _kernels is not None and all(np.isfinite(a).all() for a in arrays):
-        _kernels._stagger(*arrays, turn is not None, float(d), float(clearance), int(samples),
-                          DELAYS, np.array(SEGMENT), _coarse_first(samples), delay)
+        _kernels.run(_kernels._stagger, R, *arrays, turn is not None, float(d),
+                     float(clearance), int(samples), DELAYS, np.array(SEGMENT),
+                     _coarse_first(samples), delay)
         return delay
     longest = move.max(-1) if n else np.zeros(R)
     live = np.flatnonzero(longest > 0.0) if n >= 2 else np.zeros(0, int)
@@ -708,9 +708,9 @@ def _choose(start, target, windows, duration, total, base, bounds, d, turn):
     least = np.broadcast_to(np.asarray(bounds.min_clearance, dtype=float), (E,))
     best, separation = np.zeros(E, dtype=np.int64), np.full((C, E), np.nan)
     *arrays, turns = arrays
-    _kernels._choose(*arrays, turns, turn is not None, float(d), GRID, np.array(SEGMENT),
-                     _coarse_first(len(GRID)), np.ascontiguousarray(clearance),
-                     np.ascontiguousarray(least), best, separation)
+    _kernels.run(_kernels._choose, E, *arrays, turns, turn is not None, float(d), GRID,
+                 np.array(SEGMENT), _coarse_first(len(GRID)), np.ascontiguousarray(clearance),
+                 np.ascontiguousarray(least), best, separation)
     rest = np.flatnonzero(best < 0)  # every candidate's separation computed: as numpy chooses
     if len(rest):
         best[rest] = _best(separation[:, rest], total[:, rest], clearance[rest], least[rest])

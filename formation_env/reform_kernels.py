@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
 import numpy as np
 
-from formation_env import control, formation, ops, reform
+from formation_env import control, formation, kernels, ops, reform
 
 _point = reform._point
 
@@ -128,16 +130,15 @@ def _separation(c, e, start, target, windows, duration, total, base, turn, turni
 
 def _make(digest):
     @numba.njit(cache=True, nogil=True)
-    def cheap_bounds(rigid, g1, g2, g3, Tn, Tn2, Tn3, v_min, v_max, max_turn_rate, max_torque,
-                     mbar_v, mbar_w, coriolis, wheel_radius, half_axle, order, rows, ok):
+    def cheap_bounds(rows, rigid, g1, g2, g3, Tn, Tn2, Tn3, v_min, v_max, max_turn_rate, max_torque,
+                     mbar_v, mbar_w, coriolis, wheel_radius, half_axle, order, ok):
         """``reform._feasible``'s speed, turn-rate and torque bounds of the moves ``rows``
-        into ``ok`` (the heading is numpy's): ``rigid, g1, g2, g3 (G, U, 2)`` (the frame's
+        into ``ok[rows]`` (the heading is numpy's): ``rigid, g1, g2, g3 (G, U, 2)`` (the frame's
         velocity and the duration-free rates), ``Tn, Tn2, Tn3 (U,)`` the duration and its
         powers (numpy's), per-move bounds ``(U,)``; the grid instants in ``order``, each move
         until one fails."""
         assert digest
-        for q in range(rows.shape[0]):
-            u = rows[q]
+        for u in rows:
             good = True
             for g in order:
                 x1 = rigid[g, u, 0] + g1[g, u, 0] / Tn[u]
@@ -151,12 +152,13 @@ def _make(digest):
                         and abs(right) <= max_torque and abs(left) <= max_torque):
                     good = False
                     break
-            ok[q] = good
+            ok[u] = good
 
     @numba.njit(cache=True, nogil=True)
-    def stagger(start, target, windows, move, base, turn, turning, d, clearance, samples,
+    def stagger(rows, start, target, windows, move, base, turn, turning, d, clearance, samples,
                 delays, segment, order, delay):
-        """:func:`formation_env.reform.stagger` into ``delay (R, N)`` (zeros given)."""
+        """:func:`formation_env.reform.stagger` of rows ``rows`` into ``delay (R, N)`` (zeros
+        given)."""
         assert digest  # the sources' digest: in the closure, so in numba's cache key
         R, n = move.shape
         K, S = delays.shape[0], segment.shape[0]
@@ -172,7 +174,7 @@ def _make(digest):
         for q in range(samples):
             for k in range(S):
                 porder[q * S + k] = k * samples + order[q]
-        for r in range(R):
+        for r in rows:
             if n < 2:
                 continue
             longest = move[r, 0]
@@ -256,9 +258,9 @@ def _make(digest):
                 delay[r, i] = cand[chosen[i]]
 
     @numba.njit(cache=True, nogil=True)
-    def choose(start, target, windows, duration, total, base, turn, turning, d, grid, segment,
+    def choose(rows, start, target, windows, duration, total, base, turn, turning, d, grid, segment,
                order, clearance, min_clearance, best, sep):
-        """For each row ``e``, ``reform._best`` of the candidates' separations into
+        """For each row ``e`` of ``rows``, ``reform._best`` of the candidates' separations into
         ``best[e]`` and the chosen one's separation into ``sep[best[e], e]``: the clear
         candidate (``>= clearance[e]``) of least total duration (the first of equal ones),
         else the first of those that keep ``min_clearance[e]`` by their score ``1e4 + total``;
@@ -270,7 +272,7 @@ def _make(digest):
         cx, cy, ax, ay = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
         low = np.empty(C)  # each candidate's separation, or a number above it below clearance
         near_score = np.empty(C)
-        for e in range(E):
+        for e in rows:
             best[e] = -1
             longest = total[0, e]
             for c in range(C):
@@ -313,3 +315,20 @@ _SOURCES = int.from_bytes(hashlib.sha256(b"".join(
     Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7],
     "little")
 _stagger, _choose, _cheap_bounds = _make(_SOURCES)
+_pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the rows
+
+
+def run(kernel, count, *args):
+    """``kernel(rows, *args)`` for rows ``0 .. count - 1``, in shares over
+    :func:`kernels.threads` Python threads (the loops release the GIL; each row is computed by
+    one thread, so the bits are the same for any count), serially in a forked process or for
+    few rows."""
+    global _pool
+    threads = 1 if kernels._forked else min(kernels.threads(), count // 4)
+    if threads <= 1:
+        return kernel(np.arange(count), *args)
+    if _pool is None or _pool[0] != os.getpid() or _pool[1]._max_workers < threads:
+        _pool = os.getpid(), ThreadPoolExecutor(threads, thread_name_prefix="reform")
+    every = np.arange(count)
+    for done in [_pool[1].submit(kernel, every[k::threads], *args) for k in range(threads)]:
+        done.result()
