@@ -379,3 +379,31 @@ def test_each_row_is_planned_as_if_alone(monkeypatch):
         assert_same_bits(reform.plan(*args), want)
         assert len(reform._memo) <= 2
     reform.clear_memo()
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_compiled_and_numpy_planners_give_the_recorded_bits(monkeypatch, threads):
+    """The planner's compiled loops (formation_env/reform_kernels.py: stagger, the choice among
+    the candidates, the bisection's speed, turn-rate and torque bounds; rows shared over
+    threads) and its numpy form give the recorded plans to the last bit, over plans of every
+    tier of the choice (clear, keeping min_clearance only, neither)."""
+    kernels = pytest.importorskip("formation_env.reform_kernels")
+    monkeypatch.setattr(kernels.kernels, "threads", lambda: threads)
+    cases = list(recorded_plans())
+    tiers = np.zeros(3, dtype=int)
+    for args, want in cases:
+        b, sep = args[3], want.separation
+        tiers += [(sep >= b.clearance).sum(), ((sep < b.clearance) & (sep >= b.min_clearance))
+                  .sum(), (sep < b.min_clearance).sum()]
+    assert tiers.tolist() == [66, 55, 85]
+    for compiled in (kernels, None) if threads == 1 else (kernels,):
+        monkeypatch.setattr(reform, "_kernels", compiled)
+        for args, want in cases:
+            assert_same_bits(reform._plan(*args), want)
+    # the compiled loops' inputs must be finite: otherwise numpy plans (the same rule)
+    args, want = cases[0]
+    monkeypatch.setattr(reform, "_kernels", kernels)
+    assert reform._choose(*[np.full_like(a, np.nan) if k == 0 else a for k, a in enumerate(
+        (args[0], args[1], np.zeros((1, len(args[0]), args[0].shape[1], 2, 2)),
+         np.ones((1, len(args[0]), args[0].shape[1])), np.ones((1, len(args[0]))),
+         args[2]))], args[3], args[5], args[6]) is None
