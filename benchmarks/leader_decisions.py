@@ -9,10 +9,14 @@
 Every env takes the ``--rule`` (default ``specialist``) at each decision; autoresets are
 included (an episode's drive to its first decision counts as time, not as a decision).  Each
 figure is the median of ``--repeats`` timed runs of ``--seconds`` each; the ratios are to the
-legacy wrapper's median in the same run.  ``--scenario generated`` times one fixed mission of
-the ``generated`` family (its mission 0 for seed 0), the same for both envs; ``--reform``
-overrides the scenario's ``control.reform`` for both (``exchange``: no planned transitions,
-whose planning, ``reform.plan`` at every switch, is most of six_robots' time).
+legacy wrapper's median in the same run.  The planner's memo (``reform.MEMO_SIZE`` distinct
+cases) is cleared before every timed run, so that no run replays the plans of an earlier one
+(each repeat drives the same seeded episodes); ``--memo-size 0`` turns it off.
+``--scenario generated`` times one fixed mission of the ``generated`` family (its mission 0
+for seed 0), the same for both envs; ``--reform`` overrides the scenario's
+``control.reform`` for both (``exchange``: no planned transitions; six_robots plans each one,
+``reform.plan``, once per decision in the vector env and twice in the legacy wrapper, at the
+switch and for the choice).
 """
 
 from __future__ import annotations
@@ -30,9 +34,11 @@ if str(ROOT) not in sys.path:
 
 def legacy_rate(scenario, seconds, rule="specialist"):
     from benchmarks.legacy_leader import LeaderSelectWrapper
+    from formation_env import reform
 
     w = LeaderSelectWrapper(scenario)
-    w.reset(seed=0)
+    w.reset(seed=0)  # (compiles the planner's loops, if they are not in numba's cache)
+    reform.clear_memo()
     decisions, episode, start = 0, 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         w.reset(seed=episode)
@@ -46,11 +52,13 @@ def legacy_rate(scenario, seconds, rule="specialist"):
 
 
 def vec_rate(scenario, num_envs, seconds, backend=None, rule="specialist"):
+    from formation_env import reform
     from formation_env.wrappers import LeaderSelectVecEnv
 
     venv = LeaderSelectVecEnv(scenario, num_envs, seed=0, backend=backend)
     venv.reset()
     venv.step(venv.rule_actions(rule))  # compile and warm up
+    reform.clear_memo()
     decisions, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         venv.step(venv.rule_actions(rule))

@@ -23,7 +23,12 @@ sources and the lower bounds; in short:
 
 Pure batched functions, each row of a batch planned on its own (the same bits alone or in any
 batch: ``tests/test_reform.py`` replays plans recorded from the first, unbatched version), so
-:func:`plan` keeps the plans of recent distinct rows.  The simulation (``sim.py``) keeps the
+:func:`plan` keeps the plans of recent distinct rows.  With numba (the ``fast`` extra) the
+planner's loops are compiled (:mod:`formation_env.reform_kernels`: :func:`stagger`, the choice
+among the candidates, and the speed, turn-rate and torque bounds of the bisection; the
+heading's ``arctan2`` stays numpy's) and compute a separation only as far as the choice needs
+it; the per-element reference point :func:`_point` is the formula of both forms, which give
+the same bits (tested on the recorded plans).  The simulation (``sim.py``) keeps the
 plan (``duration``, ``windows``, and a prior plan it waits for) and evaluates
 :func:`planned_offsets` (the ``ops.elementwise`` formula :func:`planned_axis`) every step,
 which both backends consume (``Simulation.slot_offsets``).

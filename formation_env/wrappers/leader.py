@@ -125,6 +125,12 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
     when all move to the next mission and those mid-episode are truncated (their decision
     observation in ``final_obs``, so value bootstrapping stays correct).
 
+    Under planned re-formation (``control.reform = "planned"``) a zone entry's transition is
+    planned once, for the leader chosen (``Simulation.defer_plans``): the observation, reward
+    and infos at a decision do not depend on the plan, and the switch instant's offsets are the
+    same for any plan (``Simulation._hold_plans``), so the numbers are those of planning first
+    for the rule's leader, as a plain switch does (``tests/test_leader.py``).
+
     ``compiled_segments``: whether each segment between decisions is driven by one compiled
     call (:mod:`formation_env.segment_kernels`: the numba backend without the barrier filter),
     else step by step in Python (the same numbers).
