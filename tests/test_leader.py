@@ -425,6 +425,7 @@ def _decisions(defer, scenario, num_envs, steps, seed=7, **kwargs):
 @pytest.mark.parametrize("scenario, num_envs, steps, kwargs", [
     ("six_robots", 5, 8, {}),  # interrupted plans, a circle
     ("six_robots", 4, 6, dict(max_cycles=500, start_jitter=0.3, backend="numpy")),
+    ("six_robots", 3, 5, dict(control={"slot_assignment": "min_travel"})),  # slots by move time
 ])
 def test_a_decision_is_planned_once_with_the_numbers_of_planning_twice(scenario, num_envs, steps,
                                                                        kwargs):
@@ -446,10 +447,10 @@ def test_a_decision_is_planned_once_with_the_numbers_of_planning_twice(scenario,
         # second one without (a switch plans for the rule's leader first)
         rows = len(one[0][0][0])
         assert rows == pending  # one planned row per decision (no two cases alike here)
-        chosen = [c for c in two if len(c[0][0]) == rows and np.array_equal(
-            c[0][0], one[0][0][0])]
+        chosen = [c for c in two if all(np.array_equal(x, y) for x, y in zip(
+            c[0][:3], one[0][0][:3]))]  # the same start, target and frame velocity
         assert chosen, "the chosen leader's plan is among the twice-planning run's calls"
-        for a, b in zip(one[0][1], chosen[-1][1]):
+        for a, b in zip(one[0][1], chosen[0][1]):
             assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
     assert decided >= num_envs * (steps - 1)
     # planner rows: one per decision with deferral (plus any entry at an episode's end),
