@@ -25,13 +25,13 @@ Pure batched functions, each row of a batch planned on its own (the same bits al
 batch: ``tests/test_reform.py`` replays plans recorded from the first, unbatched version), so
 :func:`plan` keeps the plans of recent distinct rows.  With numba (the ``fast`` extra) the
 planner's loops are compiled (:mod:`formation_env.reform_kernels`: :func:`stagger`, the choice
-among the candidates, and the speed, turn-rate and torque bounds of the bisection; the
-heading's ``arctan2`` stays numpy's) and compute a separation only as far as the choice needs
-it; the per-element reference point :func:`_point` is the formula of both forms, which give
-the same bits (tested on the recorded plans).  The simulation (``sim.py``) keeps the
-plan (``duration``, ``windows``, and a prior plan it waits for) and evaluates
-:func:`planned_offsets` (the ``ops.elementwise`` formula :func:`planned_axis`) every step,
-which both backends consume (``Simulation.slot_offsets``).
+among the candidates, and the bisection's bounds, whose heading numpy's ``arctan2`` decides
+where the compiled angle is within :data:`HEADING_MARGIN` of the bound) and compute a
+separation only as far as the choice needs it; the per-element reference point
+:func:`_point` is the formula of both forms, which give the same bits (tested on the recorded
+plans).  The simulation (``sim.py``) keeps the plan (``duration``, ``windows``, and a prior
+plan it waits for) and evaluates :func:`planned_offsets` (the ``ops.elementwise`` formula
+:func:`planned_axis`) every step, which both backends consume (``Simulation.slot_offsets``).
 """
 
 from __future__ import annotations
@@ -348,7 +348,7 @@ def _feasible(rigid, frame, rates, T, bounds, nominal):
     Tn = np.maximum(T, 1e-9)[..., None]
     g1, g2, g3 = rates
     if _kernels is not None and all(np.ndim(x) == 0 for x in (
-            bounds.max_torque, nominal.mbar_v, nominal.mbar_w, nominal.coriolis,
+            bounds.max_heading, bounds.max_torque, nominal.mbar_v, nominal.mbar_w, nominal.coriolis,
             nominal.wheel_radius, nominal.half_axle)):
         return _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal)
     c1 = rigid + g1 / Tn
@@ -367,23 +367,26 @@ def _feasible(rigid, frame, rates, T, bounds, nominal):
     return ok
 
 
+HEADING_MARGIN = 1e-9  # rad: compiled headings this near the bound are numpy's to decide
+
+
 def _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal):
-    """:func:`_feasible` with its speed, turn-rate and torque bounds compiled
-    (:mod:`formation_env.reform_kernels`, each move until a bound fails) and the heading's
-    ``arctan2`` numpy's, where those hold: the same booleans."""
+    """:func:`_feasible` with its bounds compiled (:mod:`formation_env.reform_kernels`, each
+    move until a bound fails), the heading's numpy ``arctan2`` where the compiled angle is
+    within 1e-9 rad of the bound: the same booleans."""
     G, U = rigid.shape[:2]
     flat = [np.ascontiguousarray(a.reshape(G, U, 2), dtype=float) for a in (rigid, *rates)]
     Tn = Tn.reshape(U)
     per = [np.ascontiguousarray(np.broadcast_to(np.asarray(f, dtype=float).reshape(-1), (U,)))
            for f in (bounds.v_min, bounds.v_max, bounds.max_turn_rate)]
     n = nominal
-    cheap = np.zeros(U, dtype=bool)
-    _kernels.run(_kernels._cheap_bounds, U, *flat, Tn, Tn**2, Tn**3, *per,
+    status = np.zeros(U, dtype=np.int8)
+    _kernels.run(_kernels._bounds_held, U, *flat, Tn, Tn**2, Tn**3, *per,
                  float(bounds.max_torque), float(n.mbar_v), float(n.mbar_w),
                  float(n.coriolis), float(n.wheel_radius), float(n.half_axle),
-                 _coarse_first(G), cheap)
-    ok = cheap.copy()
-    rows = np.flatnonzero(cheap)  # the moves whose other bounds hold: their headings
+                 float(bounds.max_heading), HEADING_MARGIN, _coarse_first(G), status)
+    ok = status == 1
+    rows = np.flatnonzero(status == 2)  # headings too near the bound: numpy's numbers decide
     if len(rows):
         c1 = flat[0][:, rows] + flat[1][:, rows] / Tn[rows, None]
         pose = np.arctan2(c1[..., 1], c1[..., 0])

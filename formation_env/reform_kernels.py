@@ -130,19 +130,26 @@ def _separation(c, e, start, target, windows, duration, total, base, turn, turni
 
 def _make(digest):
     @numba.njit(cache=True, nogil=True)
-    def cheap_bounds(rows, rigid, g1, g2, g3, Tn, Tn2, Tn3, v_min, v_max, max_turn_rate, max_torque,
-                     mbar_v, mbar_w, coriolis, wheel_radius, half_axle, order, ok):
-        """``reform._feasible``'s speed, turn-rate and torque bounds of the moves ``rows``
-        into ``ok[rows]`` (the heading is numpy's): ``rigid, g1, g2, g3 (G, U, 2)`` (the frame's
-        velocity and the duration-free rates), ``Tn, Tn2, Tn3 (U,)`` the duration and its
-        powers (numpy's), per-move bounds ``(U,)``; the grid instants in ``order``, each move
-        until one fails."""
+    def bounds_held(rows, rigid, g1, g2, g3, Tn, Tn2, Tn3, v_min, v_max, max_turn_rate,
+                    max_torque, mbar_v, mbar_w, coriolis, wheel_radius, half_axle, max_heading,
+                    margin, order, status):
+        """``reform._feasible`` of the moves ``rows`` into ``status[rows]``: 1 if every bound
+        holds at every grid instant (taken in ``order``, each move until one fails), 0 if one
+        fails, 2 if the speed, turn-rate and torque bounds hold but a heading is within
+        ``margin`` of ``max_heading`` (numpy's ``arctan2`` then decides).  ``rigid, g1, g2, g3
+        (G, U, 2)`` are the frame's velocity and the duration-free rates, ``Tn, Tn2, Tn3 (U,)``
+        the duration and its powers (numpy's), the bounds per move ``(U,)``.  The heading
+        against the frame, ``angle(exp(i (arctan2(c1) - arctan2(rigid))))``, is the signed
+        angle from ``rigid`` to ``c1``, ``atan2(cross, dot)``, to some 1e-15 rad for vectors
+        that are not near zero (those are left to numpy too): ``margin`` (1e-9) keeps every
+        decision the one numpy's numbers make."""
         assert digest
         for u in rows:
-            good = True
+            state = 1
             for g in order:
-                x1 = rigid[g, u, 0] + g1[g, u, 0] / Tn[u]
-                y1 = rigid[g, u, 1] + g1[g, u, 1] / Tn[u]
+                rx, ry = rigid[g, u, 0], rigid[g, u, 1]
+                x1 = rx + g1[g, u, 0] / Tn[u]
+                y1 = ry + g1[g, u, 1] / Tn[u]
                 v, w, dv, dw = formation.reference_rates(
                     x1, y1, g2[g, u, 0] / Tn2[u], g2[g, u, 1] / Tn2[u], g3[g, u, 0] / Tn3[u],
                     g3[g, u, 1] / Tn3[u])
@@ -150,9 +157,18 @@ def _make(digest):
                                                     wheel_radius, half_axle)
                 if not (v >= v_min[u] and v <= v_max[u] and abs(w) <= max_turn_rate[u]
                         and abs(right) <= max_torque and abs(left) <= max_torque):
-                    good = False
+                    state = 0
                     break
-            ok[u] = good
+                if rx * rx + ry * ry < 1e-12 or x1 * x1 + y1 * y1 < 1e-12:
+                    state = 2
+                    continue
+                heading = abs(math.atan2(rx * y1 - ry * x1, rx * x1 + ry * y1))
+                if heading > max_heading + margin:
+                    state = 0
+                    break
+                if heading >= max_heading - margin:
+                    state = 2
+            status[u] = state
 
     @numba.njit(cache=True, nogil=True)
     def stagger(rows, start, target, windows, move, base, turn, turning, d, clearance, samples,
@@ -306,7 +322,7 @@ def _make(digest):
                                         turn, turning, d, grid, segment, -np.inf, cx, cy, ax,
                                         ay, order)
 
-    return stagger, choose, cheap_bounds
+    return stagger, choose, bounds_held
 
 
 # numba's cache of a function sees changes to its own file only: the loops are closures over a
@@ -314,7 +330,7 @@ def _make(digest):
 _SOURCES = int.from_bytes(hashlib.sha256(b"".join(
     Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7],
     "little")
-_stagger, _choose, _cheap_bounds = _make(_SOURCES)
+_stagger, _choose, _bounds_held = _make(_SOURCES)
 _pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the rows
 
 

@@ -400,6 +400,10 @@ def test_compiled_and_numpy_planners_give_the_recorded_bits(monkeypatch, threads
         monkeypatch.setattr(reform, "_kernels", compiled)
         for args, want in cases:
             assert_same_bits(reform._plan(*args), want)
+    if threads == 3:  # every heading left to numpy's arctan2: the same plans
+        monkeypatch.setattr(reform, "HEADING_MARGIN", 10.0)
+        for args, want in cases[::4]:
+            assert_same_bits(reform._plan(*args), want)
     # the compiled loops' inputs must be finite: otherwise numpy plans (the same rule)
     args, want = cases[0]
     monkeypatch.setattr(reform, "_kernels", kernels)
