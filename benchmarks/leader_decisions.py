@@ -9,7 +9,8 @@
 Every env takes the ``--rule`` (default ``specialist``) at each decision; autoresets are
 included (an episode's drive to its first decision counts as time, not as a decision).  Each
 figure is the median of ``--repeats`` timed runs of ``--seconds`` each; the ratios are to the
-legacy wrapper's median in the same run.  The planner's memo (``reform.MEMO_SIZE`` distinct
+legacy wrapper's median in the same run; the last column is the time spent in
+``reform.plan`` per decision (median).  The planner's memo (``reform.MEMO_SIZE`` distinct
 cases) is cleared before every timed run, so that no run replays the plans of an earlier one
 (each repeat drives the same seeded episodes); ``--memo-size 0`` turns it off.
 ``--scenario generated`` times one fixed mission of the ``generated`` family (its mission 0
@@ -32,6 +33,26 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
+def _timed_plans(run):
+    """``run()``'s result and the seconds spent in ``reform.plan`` meanwhile."""
+    from formation_env import reform
+
+    plan, spent = reform.plan, [0.0]
+
+    def timed(*args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return plan(*args, **kwargs)
+        finally:
+            spent[0] += time.perf_counter() - start
+
+    reform.plan = timed
+    try:
+        return run(), spent[0]
+    finally:
+        reform.plan = plan
+
+
 def legacy_rate(scenario, seconds, rule="specialist"):
     from benchmarks.legacy_leader import LeaderSelectWrapper
     from formation_env import reform
@@ -39,16 +60,21 @@ def legacy_rate(scenario, seconds, rule="specialist"):
     w = LeaderSelectWrapper(scenario)
     w.reset(seed=0)  # (compiles the planner's loops, if they are not in numba's cache)
     reform.clear_memo()
-    decisions, episode, start = 0, 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        w.reset(seed=episode)
-        episode += 1
-        done = False
-        while not done:
-            _, _, term, trunc, _ = w.step(w.rule_action(rule))
-            decisions += 1
-            done = term or trunc
-    return decisions / (time.perf_counter() - start)
+
+    def run():
+        decisions, episode, start = 0, 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            w.reset(seed=episode)
+            episode += 1
+            done = False
+            while not done:
+                _, _, term, trunc, _ = w.step(w.rule_action(rule))
+                decisions += 1
+                done = term or trunc
+        return decisions, time.perf_counter() - start
+
+    (decisions, elapsed), planning = _timed_plans(run)
+    return decisions / elapsed, planning / decisions
 
 
 def vec_rate(scenario, num_envs, seconds, backend=None, rule="specialist"):
@@ -59,11 +85,16 @@ def vec_rate(scenario, num_envs, seconds, backend=None, rule="specialist"):
     venv.reset()
     venv.step(venv.rule_actions(rule))  # compile and warm up
     reform.clear_memo()
-    decisions, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        venv.step(venv.rule_actions(rule))
-        decisions += num_envs
-    return decisions / (time.perf_counter() - start)
+
+    def run():
+        decisions, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            venv.step(venv.rule_actions(rule))
+            decisions += num_envs
+        return decisions, time.perf_counter() - start
+
+    (decisions, elapsed), planning = _timed_plans(run)
+    return decisions / elapsed, planning / decisions
 
 
 def scenario_of(name, reform=None):
@@ -105,14 +136,15 @@ def main(argv=None):
     medians = []
     for _ in range(args.repeats):  # interleaved, so machine noise hits every row alike
         medians.append([run() for _, _, run in rows])
-    rates = [statistics.median(col) for col in zip(*medians)]
+    rates = [statistics.median(r for r, _ in col) for col in zip(*medians)]
+    planning = [statistics.median(p for _, p in col) for col in zip(*medians)]
     reform = "" if args.reform is None else f", control.reform = {args.reform}"
     print(f"scenario {args.scenario}{reform}, rule {args.rule}, {args.repeats} x "
           f"{args.seconds:g} s per row")
-    print("| env | B | decisions/s (median) | x legacy |")
-    print("|---|---|---|---|")
-    for (name, b, _), rate in zip(rows, rates):
-        print(f"| {name} | {b} | {rate:.1f} | {rate / rates[0]:.0f} |")
+    print("| env | B | decisions/s (median) | x legacy | planning, ms per decision (median) |")
+    print("|---|---|---|---|---|")
+    for (name, b, _), rate, plan in zip(rows, rates, planning):
+        print(f"| {name} | {b} | {rate:.1f} | {rate / rates[0]:.0f} | {1e3 * plan:.2f} |")
     return rates
 
 
