@@ -43,6 +43,23 @@ def _nan_min(least, value):
     return value if (value < least or value != value) else least
 
 
+@numba.njit(nogil=True, inline="always")
+def _nearer(least, dx, dy):
+    """``(min(least, dx^2 + dy^2), whether that fell)``: the squared distance in the numpy
+    forms' order (``0 + dx^2 + dy^2``); a NaN wins, as in ``np.minimum``."""
+    g2 = 0.0 + dx * dx
+    g2 = g2 + dy * dy
+    if g2 < least or g2 != g2:
+        return g2, True
+    return least, False
+
+
+@numba.njit(nogil=True, inline="always")
+def _below(least, bound):
+    """Whether the least squared distance so far is a distance below ``bound`` (or NaN)."""
+    return math.sqrt(least) < bound or least != least
+
+
 @numba.njit(nogil=True)
 def _least_gap(ax, ay, bx, by, bound, order):
     """The least distance between points ``a[p]`` and ``b[p]`` (rows of one robot's
@@ -50,14 +67,11 @@ def _least_gap(ax, ay, bx, by, bound, order):
     number below it."""
     least = np.inf
     for p in order:
-        dx, dy = ax[p] - bx[p], ay[p] - by[p]
-        g2 = 0.0 + dx * dx
-        g2 = g2 + dy * dy
-        if g2 < least or g2 != g2:
-            least = g2
-            if math.sqrt(least) < bound or least != least:
-                return math.sqrt(least)
+        least, fell = _nearer(least, ax[p] - bx[p], ay[p] - by[p])
+        if fell and _below(least, bound):
+            return math.sqrt(least)
     return math.sqrt(least)
+
 
 @numba.njit(nogil=True)
 def _robot_points(r, i, begin, start, target, windows, move, base, turn, turning, d, t,
@@ -124,15 +138,12 @@ def _separation(c, e, start, target, windows, duration, total, base, turn, turni
             for i in range(N):
                 xi, yi = cx[i] + f * ax[i], cy[i] + f * ay[i]
                 for j in range(i + 1, N):
-                    dx = xi - (cx[j] + f * ax[j])
-                    dy = yi - (cy[j] + f * ay[j])
-                    g2 = 0.0 + dx * dx
-                    g2 = g2 + dy * dy
-                    if g2 < least or g2 != g2:
-                        least = g2
-                        if math.sqrt(least) < bound or least != least:
-                            return math.sqrt(least)
+                    least, fell = _nearer(least, xi - (cx[j] + f * ax[j]),
+                                          yi - (cy[j] + f * ay[j]))
+                    if fell and _below(least, bound):
+                        return math.sqrt(least)
     return math.sqrt(least)
+
 
 def _make(digest):
     @numba.njit(cache=True, nogil=True)

@@ -685,7 +685,14 @@ class Scenario:
     @classmethod
     def _finish(cls, values, at):
         s = cls(**values)
+        if s.path["type"] == "circle" and s.path["speed"] / s.path["radius"] == 0.0:
+            at.key("path").key("speed").fail(
+                f"{s.path['speed']} m/s on a radius of {s.path['radius']} m is no angular rate "
+                f"(it rounds to 0 rad/s): a larger speed or a smaller radius")
         path = s.make_path()
+        if not math.isfinite(path.duration):
+            at.key("path").fail(f"the path takes {path.duration} s (its speed or rate rounds "
+                                f"its time to infinity): a larger speed or rate")
         if s.path["type"] == "waypoints" and s.duration is not None \
                 and s.duration > path.duration + 1e-9:
             at.key("duration").fail(

@@ -144,6 +144,14 @@ def test_a_path_that_overflows_is_refused():
            "path: ", "overflow")
 
 
+def test_a_path_too_slow_for_floats_is_refused():
+    # found by tests/test_robustness_core.py: 5e-324 m/s on a circle is an angular rate of 0
+    refuse({**paper_raw(), "path": {"type": "circle", "radius": 8.0, "speed": 5e-324}},
+           "path.speed: ", "no angular rate")
+    refuse({**paper_raw(), "path": {"type": "lemniscate", "size": 8.0, "rate": 5e-324}},
+           "path: ", "takes inf s")
+
+
 def test_description_must_be_a_string():
     raw = paper_raw()
     refuse({**raw, "description": 5}, "description", "expected a string, got 5")
