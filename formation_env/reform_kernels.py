@@ -73,6 +73,20 @@ def _least_gap(ax, ay, bx, by, bound, order):
     return math.sqrt(least)
 
 
+@numba.njit(nogil=True, inline="always")  # (as the loops it replaced: no call's reference counts)
+def _nearest_placed(x, y, held_x, held_y, chosen, bound, order):
+    """The least distance between a robot's points ``x, y`` and those of every robot placed
+    (``chosen >= 0``; rows of ``held_x, held_y``), or, as soon as it is below ``bound``, a
+    number below it."""
+    near = np.inf
+    for j in range(chosen.shape[0]):
+        if chosen[j] >= 0:
+            near = _nan_min(near, _least_gap(x, y, held_x[j], held_y[j], bound, order))
+            if not near >= bound:
+                break
+    return near
+
+
 @numba.njit(nogil=True)
 def _robot_points(r, i, begin, start, target, windows, move, base, turn, turning, d, t,
                   segment, out_x, out_y):
@@ -240,13 +254,8 @@ def _make(digest):
                     chosen[i] = 0
                     continue
                 # at no delay, against every robot placed (at its delay)
-                near = np.inf
-                for j in range(n):
-                    if chosen[j] >= 0:
-                        near = _nan_min(near, _least_gap(first_x[i], first_y[i], held_x[j],
-                                                         held_y[j], clearance, porder))
-                        if not near >= clearance:
-                            break
+                near = _nearest_placed(first_x[i], first_y[i], held_x, held_y, chosen,
+                                       clearance, porder)
                 if near >= clearance:
                     chosen[i] = 0
                     continue
@@ -257,13 +266,8 @@ def _make(digest):
                 for k in range(1, K):  # the least delay that keeps clear
                     _robot_points(r, i, cand[k], start, target, windows, move, base, turn,
                                   turning, d, t, segment, mine_x[k], mine_y[k])
-                    near = np.inf
-                    for j in range(n):
-                        if chosen[j] >= 0:
-                            near = _nan_min(near, _least_gap(mine_x[k], mine_y[k], held_x[j],
-                                                             held_y[j], clearance, porder))
-                            if not near >= clearance:
-                                break
+                    near = _nearest_placed(mine_x[k], mine_y[k], held_x, held_y, chosen,
+                                           clearance, porder)
                     low[k] = near
                     if near >= clearance:
                         pick = k
@@ -273,14 +277,8 @@ def _make(digest):
                     for k in range(K - 1, -1, -1):  # each before the last best: ties win
                         if low[k] < most:  # its least is below already
                             continue
-                        near = np.inf
-                        for j in range(n):
-                            if chosen[j] >= 0:
-                                near = _nan_min(near, _least_gap(mine_x[k], mine_y[k],
-                                                                 held_x[j], held_y[j], most,
-                                                                 porder))
-                                if not near >= most:
-                                    break
+                        near = _nearest_placed(mine_x[k], mine_y[k], held_x, held_y,
+                                               chosen, most, porder)
                         if near >= most:  # computed to the end: exact
                             most, pick = near, k
                 chosen[i] = pick
