@@ -7,8 +7,9 @@ pure arithmetic, one per call like the step's, sized to take as long as one step
 thread, with ~60 us of Python between calls as between steps.  The peer shares nothing
 between its threads, so its ratio is what this machine gives two threads now, in one region
 per call: the ceiling for the step's (a shared VM's second core is often worth less than a
-whole one).  Run it under ``OMP_WAIT_POLICY=passive`` or ``NUMBA_THREADING_LAYER=workqueue``
-to compare numba's ways of waiting (README, Limits).
+whole one).  Last, what an empty region costs on 2 threads with that Python between calls:
+whether a thread has to be woken at every call.  Run it under ``OMP_WAIT_POLICY=passive`` or
+``NUMBA_THREADING_LAYER=workqueue`` to compare numba's ways of waiting (README, Limits).
 """
 
 import time
@@ -75,6 +76,11 @@ def main():
     print(f"peer (arithmetic, {1e6 / calls[1]:.0f} us a call on 1 thread): 2 threads / 1 thread: "
           f"{ceiling:.2f}")
     print(f"step's ratio / peer's: {ratio / ceiling:.2f}")
+    work = 0  # the peer with nothing to compute: what starting a region costs
+
+    empty = _rate(peer, 2)
+    print(f"an empty region on 2 threads, the same Python between calls: "
+          f"{1e6 / empty - GAP * 1e6:.1f} us a call")
 
 
 if __name__ == "__main__":

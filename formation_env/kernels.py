@@ -558,9 +558,10 @@ def threads() -> int:
     cores).  Their waiting is OpenMP's own (numba's usual layer): a thread spins a few ms on a
     wait before it sleeps, so one step's region finds the other awake.  Threads that never
     spin (``OMP_WAIT_POLICY=passive``, which this module set before) must be woken at every
-    step, which cost more than the second thread gave: 2 threads were 0.75x one thread at
-    B = 1024 on this 2-core VM (an empty region: 36-87 us, against ~2 us awake).  On cores
-    busy with other work (a learner), use one thread, or that variable (README, Limits)."""
+    step, which cost more than the second thread gave: 2 threads were 0.70-0.75x one thread at
+    B = 1024 on this 2-core VM (an empty region: 85 us a call, against 5 us awake;
+    ``python -m benchmarks.threads`` with and without the variable).  On cores busy with other
+    work (a learner), use one thread, or that variable (README, Limits)."""
     return numba.get_num_threads()
 
 

@@ -118,6 +118,7 @@ class Generators(list):
 
 
 FRAME_TABLE_LIMIT = 1 << 20  # steps; beyond this the path is evaluated directly, not tabulated
+DISTURBANCE_DRAWS = 12  # uniforms per robot and episode (_draw_disturbance), drawn if unused
 
 
 class Simulation:
@@ -423,8 +424,8 @@ class Simulation:
         shift; ``u``: those draws, made already."""
         dist, n = self.scenario.disturbance, self.num_robots
         if u is None:
-            u = self._uniforms(ids, rngs, n * 12)
-        u = u.reshape(len(ids), n, 12)  # (envs, N, 12)
+            u = self._uniforms(ids, rngs, n * DISTURBANCE_DRAWS)
+        u = u.reshape(len(ids), n, DISTURBANCE_DRAWS)  # (envs, N, 12)
         if not self._disturbed:  # nothing to use: the plant stays nominal, the streams move on
             return
 
@@ -980,7 +981,8 @@ class Simulation:
                 self._frames_to(1), self.leader, self.slots, self.offset_start,
                 self.offset_target, self.switch_time, self._prior_leader, self._prior_slots,
                 self.specialist, self.shape_offsets, *self._step_constants, max_cycles,
-                *self._restart_template(), next_double, addresses, 12 * self.num_robots)
+                *self._restart_template(), next_double, addresses,
+                DISTURBANCE_DRAWS * self.num_robots)
             if ready:
                 break
             last = int(self.steps.max()) + 1
