@@ -3,7 +3,13 @@ its vectorised rewrite (``formation_env/reform.py`` of commit 7ce8c5c, loaded fr
 row, for the switch cases of seeded runs and random switches (``tests/test_reform.py``'s
 ``recorded_plans`` lists them).  From the repository root::
 
-    python tests/data/make_reform_plans.py        # about a minute
+    python tests/data/make_reform_plans.py          # about a minute
+    python tests/data/make_reform_plans.py --libm   # reform_plans_libm.npz, a few seconds
+
+The plans depend on the last bits of numpy's float64 ``arctan2`` (the heading bound, the
+frames), which differ between CPUs: the recording was made where numpy's vectorised
+``arctan2`` is not libm's, and ``--libm``, run where it is (``test_reform.arctan2_is_libm``),
+records the old planner's outputs for the same inputs, the plans the test expects there.
 """
 
 import collections
@@ -86,6 +92,21 @@ def record():
     return calls
 
 
+def libm_outputs(recorded, out):
+    """The old planner's plans of the inputs in ``recorded``, per row, on this machine."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_reform import arctan2_is_libm, recorded_plans
+
+    if not arctan2_is_libm():
+        raise SystemExit("--libm: numpy's arctan2 is not libm's here; record elsewhere")
+    old, groups = old_planner(), collections.defaultdict(lambda: collections.defaultdict(list))
+    for args, want in recorded_plans(recorded, libm=False):
+        for name, o in zip(reform.Plan._fields, old(*args)):
+            groups[args[0].shape[1]][name].extend(np.asarray(o))
+    np.savez_compressed(out, **{f"n{N}_{k}": np.array(v) for N, g in groups.items()
+                                for k, v in g.items()})
+
+
 def main(out):
     groups = collections.defaultdict(lambda: collections.defaultdict(list))
     for call, ((start, target, base, b, nominal, d, turn), plan) in enumerate(record()):
@@ -109,5 +130,8 @@ def main(out):
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).with_name(
-        "reform_plans.npz"))
+    here = Path(__file__).parent
+    if sys.argv[1:] == ["--libm"]:
+        libm_outputs(here / "reform_plans.npz", here / "reform_plans_libm.npz")
+    else:
+        main(Path(sys.argv[1]) if len(sys.argv) > 1 else here / "reform_plans.npz")
