@@ -8,26 +8,37 @@
 # (torchvision 0.29 pulls torch 2.14, a CUDA build).  Tianshou 2.1 goes in the same venv (its
 # requirements sit next to these pins; in the main venv it would add pandas and h5py to the dev
 # install), for tests/test_tianshou.py.
+#
+# `bash .ci/benchmarl.sh [setup|test]`: only the venv, or only the tests (.ci/run overlaps every
+# venv's set-up with the main suite); no argument: both.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+PHASE=${1:-all}
+case $PHASE in all|setup|test) ;; *) echo "usage: $0 [setup|test]" >&2; exit 2;; esac
 
 VENV=${BENCHMARL_VENV:-.venv-benchmarl}
 start=$(date +%s)
-[ -x "$VENV/bin/python" ] || { echo "+ python3 -m venv $VENV"; python3 -m venv "$VENV"; }
 PY="$VENV/bin/python"
 PIP=("$PY" -m pip install -q --disable-pip-version-check)
-echo "+ pip install torch==2.13.0, torchrl==0.11.1 tensordict==0.11.0 hydra-core, benchmarl==1.5.2 --no-deps, tianshou==2.1.0, -e ."
-"${PIP[@]}" torch==2.13.0
-"${PIP[@]}" torchrl==0.11.1 tensordict==0.11.0 hydra-core tqdm pytest scipy
-"${PIP[@]}" --no-deps benchmarl==1.5.2
-"${PIP[@]}" tianshou==2.1.0
-"${PIP[@]}" -e .
-"$PY" - <<'PY'
+if [ "$PHASE" != test ]; then
+    [ -x "$PY" ] || { echo "+ python3 -m venv $VENV"; python3 -m venv "$VENV"; }
+    echo "+ pip install torch==2.13.0, torchrl==0.11.1 tensordict==0.11.0 hydra-core, benchmarl==1.5.2 --no-deps, tianshou==2.1.0; then -e ."
+    "${PIP[@]}" torch==2.13.0
+    "${PIP[@]}" torchrl==0.11.1 tensordict==0.11.0 hydra-core tqdm pytest scipy
+    "${PIP[@]}" --no-deps benchmarl==1.5.2
+    "${PIP[@]}" tianshou==2.1.0
+    "$PY" - <<'PY'
 import benchmarl, tensordict, tianshou, torch, torchrl
 print(f"benchmarl {benchmarl.__version__}, torchrl {torchrl.__version__}, "
       f"tensordict {tensordict.__version__}, tianshou {tianshou.__version__}, "
       f"torch {torch.__version__}")
 PY
+    echo "benchmarl CI set-up: $(( $(date +%s) - start )) s"
+fi
+[ "$PHASE" = setup ] && exit 0
+# the project last (its editable install writes into the checkout; see .ci/rllib.sh)
+echo "+ pip install -e ."
+"${PIP[@]}" -e .
 echo "+ $PY -m pytest tests/test_benchmarl.py tests/test_torchrl.py tests/test_tianshou.py -q"
 timeout 900 "$PY" -m pytest tests/test_benchmarl.py tests/test_torchrl.py tests/test_tianshou.py -q \
     -p no:cacheprovider

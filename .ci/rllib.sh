@@ -4,26 +4,40 @@
 # Ray RLlib pins gymnasium (2.61: gymnasium==1.2.2) while the main venv has gymnasium 1.4, so
 # this runs in .venv-rllib (RLLIB_VENV to put it elsewhere), created here if absent.  The CPU
 # build of torch goes in first so that ray[rllib] does not pull the CUDA one.
+#
+# `bash .ci/rllib.sh [setup|test]`: only the venv, or only the tests (.ci/run overlaps every
+# venv's set-up with the main suite); no argument: both.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+PHASE=${1:-all}
+case $PHASE in all|setup|test) ;; *) echo "usage: $0 [setup|test]" >&2; exit 2;; esac
 
 VENV=${RLLIB_VENV:-.venv-rllib}
 RAY_SPEC=${RAY_SPEC:-"ray[rllib]==2.61.0"}  # the tested version; RAY_SPEC="ray[rllib]" for the newest
 TORCH_SPEC=${TORCH_SPEC:-"torch==2.13.0"}
 
 start=$(date +%s)
-if [ ! -x "$VENV/bin/python" ]; then
-    echo "+ python3 -m venv $VENV"
-    python3 -m venv "$VENV"
-fi
 PY="$VENV/bin/python"
-echo "+ pip install $TORCH_SPEC, then $RAY_SPEC pettingzoo pytest -e ."
-"$PY" -m pip install -q --disable-pip-version-check "$TORCH_SPEC"
-"$PY" -m pip install -q --disable-pip-version-check "$RAY_SPEC" pettingzoo pytest -e .
-"$PY" - <<'PY'
+if [ "$PHASE" != test ]; then
+    [ -x "$PY" ] || { echo "+ python3 -m venv $VENV"; python3 -m venv "$VENV"; }
+    echo "+ pip install $TORCH_SPEC, then $RAY_SPEC pettingzoo pytest"
+    "$PY" -m pip install -q --disable-pip-version-check "$TORCH_SPEC"
+    "$PY" -m pip install -q --disable-pip-version-check "$RAY_SPEC" pettingzoo pytest
+    "$PY" - <<'PY'
 import gymnasium, pettingzoo, ray, torch
 print(f"ray {ray.__version__}, gymnasium {gymnasium.__version__}, "
       f"pettingzoo {pettingzoo.__version__}, torch {torch.__version__}")
+PY
+    echo "rllib CI set-up: $(( $(date +%s) - start )) s"
+fi
+[ "$PHASE" = setup ] && exit 0
+# the project last: its editable install writes formation_env.egg-info into the checkout, which
+# the main venv's install (running meanwhile under .ci/run) writes too
+echo "+ pip install -e ."
+"$PY" -m pip install -q --disable-pip-version-check -e .
+"$PY" - <<'PY'
+import gymnasium
+assert gymnasium.__version__ == "1.2.2", gymnasium.__version__  # RLlib's pin, kept
 PY
 echo "+ $PY -m pytest tests/test_rllib.py tests/test_env.py -q"
 # a private Ray per test (address="local"), every Ray call bounded by the tests' own timeouts;

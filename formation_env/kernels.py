@@ -434,8 +434,8 @@ def _make_step(parallel, formulas):
         (``current_zone``, ``active_zone``, ``leader``, ``steps`` at the step's end), the
         switches ``(S, 6)`` (environment, step, zone left, zone entered, old and new leader),
         the ended environments ``(E,)`` in order, the observations (restarted), rewards,
-        ``terminated``, ``truncated``, the ended environments' last observations ``final`` and
-        their next episode's ``draws`` uniforms from the generators whose state is at
+        ``terminated``, ``truncated``, the ended environments' last observations ``(E, N,
+        obs_size)`` (in the order of the ended ones), their next episode's ``draws`` uniforms from the generators whose state is at
         ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`) ``drawn`` (rows of
         the others undefined), and the arrays of ``measurements``.  What the caller reads per
         switch and per ended environment is listed here, in one serial pass after the
@@ -477,7 +477,7 @@ def _make_step(parallel, formulas):
         if not ready:
             return (False, next_state, new_time, current, end_state, info,
                     np.empty((0, 6), np.int64), np.empty(0, np.int64), obs, rewards, terminated,
-                    truncated, final, drawn, separations, min_separation, gaps, collision,
+                    truncated, np.empty((0, N, obs_size), np.float32), drawn, separations, min_separation, gaps, collision,
                     robot_collision, tracking, formation_error, intrusion, task_led,
                     path_complete)
         for chunk in numba.prange(count):  # chunks of environments, each in the order of step
@@ -518,6 +518,7 @@ def _make_step(parallel, formulas):
             switched += entered[b]
             stopped += terminated[b] | truncated[b]
         switches, ended = np.empty((switched, 6), np.int64), np.empty(stopped, np.int64)
+        last = np.empty((stopped, N, obs_size), np.float32)  # final's rows that were written
         switched, stopped = 0, 0
         for b in range(B):
             if entered[b]:
@@ -527,9 +528,10 @@ def _make_step(parallel, formulas):
                 switched += 1
             if terminated[b] | truncated[b]:
                 ended[stopped] = b
+                last[stopped] = final[b]
                 stopped += 1
         return (True, next_state, new_time, current, end_state, info, switches, ended, obs,
-                rewards, terminated, truncated, final, drawn, separations, min_separation, gaps,
+                rewards, terminated, truncated, last, drawn, separations, min_separation, gaps,
                 collision, robot_collision, tracking, formation_error, intrusion, task_led,
                 path_complete)
 

@@ -181,11 +181,11 @@ class BatchedFormationEnv:
 
     def _fused_step(self, action):
         """:meth:`step` by one compiled pass (``Simulation.transition``): the same numbers."""
-        (obs, m, rewards, terminated, truncated, end, info, events, rows,
+        (obs, m, rewards, terminated, truncated, end, info, events, last,
          ended) = self.sim.transition(action, self.max_cycles)
         final = np.empty(self.num_envs, dtype=object)  # all None: Gymnasium 1.x's same-step form
-        for b in ended.tolist():  # copies: a view would keep the whole batch's rows alive
-            final[b] = rows[b].copy()
+        for b, rows in zip(ended.tolist(), last):  # views of last, which holds only these rows
+            final[b] = rows
         infos = dict(pose=end[..., :3], velocity=end[..., 3:], zone=info[0], active_zone=info[1],
                      leader=info[2], min_separation=m["min_separation"],
                      collision=m["collision"], formation_error=m["formation_error"],
