@@ -413,7 +413,7 @@ def _restart(b, start, state, time, steps, switch_time, leader, slots, active_zo
 
 
 def _make_step(parallel, formulas):
-    def step(state, heading, action, time, steps, active_zone, mbar_v, mbar_w, coriolis,
+    def step(state, heading, action, time, steps, current, active_zone, mbar_v, mbar_w, coriolis,
              viscous, coulomb, coriolis_on, friction_on, disturbance, disturbed, torque_limit,
              wheel_radius, half_axle, d, dt, substeps, zone_bounds, switch_bounds, use_margin,
              frame_table, leader, slots, offset_start, offset_target, switch_time, prior_leader,
@@ -426,26 +426,29 @@ def _make_step(parallel, formulas):
         into [-1, 1] (in place) and scaled to torques, :func:`advance`, a zone switch
         (:func:`_exchange_switch`), :func:`evaluate`, the episode end
         (``measures.episode_end``) and, if it ended, the restart (:func:`_restart`).  Updates
-        ``steps``, ``leader``, ``slots``, ``active_zone``, ``offset_start``, ``offset_target``,
-        ``switch_time``, ``prior_leader``, ``prior_slots`` in place; returns ``ready`` (False,
-        and nothing changed, if ``frame_table`` has no row for a step some environment reaches:
-        the caller extends it and calls again), the new ``state``, ``time`` and
-        ``current_zone`` (restarted), the step's end state, ``info (4, B)`` int64 rows
+        ``state``, ``time``, ``steps``, ``current`` (the zone of the centre), ``leader``,
+        ``slots``, ``active_zone``, ``offset_start``, ``offset_target``, ``switch_time``,
+        ``prior_leader``, ``prior_slots`` in place (restarted where an episode ended: the
+        arrays Python would otherwise box anew each step); returns ``ready`` (False, and nothing
+        changed, if ``frame_table`` has no row for a step some environment reaches: the caller
+        extends it and calls again), the step's end state, ``info (4, B)`` int64 rows
         (``current_zone``, ``active_zone``, ``leader``, ``steps`` at the step's end), the
         switches ``(S, 6)`` (environment, step, zone left, zone entered, old and new leader),
         the ended environments ``(E,)`` in order, the observations (restarted), rewards,
         ``terminated``, ``truncated``, the ended environments' last observations ``(E, N,
-        obs_size)`` (in the order of the ended ones), their next episode's ``draws`` uniforms from the generators whose state is at
-        ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`) ``drawn`` (rows of
-        the others undefined), and the arrays of ``measurements``.  What the caller reads per
+        obs_size)`` in that order, their next episode's ``draws`` uniforms from the generators
+        whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`)
+        ``drawn`` (rows of the others undefined), and the measurements the infos carry
+        (``sim.STEP_MEASUREMENTS``; returning an array costs Python a box per step).  What
+        the caller reads per
         switch and per ended environment is listed here, in one serial pass after the
         parallel one, so that Python does not search the batch for it."""
         B, N = state.shape[0], state.shape[1]
         memo = heading.reshape(3, B * N)
         torque = np.empty((B, N, 2))
-        end_state, next_state = np.empty_like(state), np.empty_like(state)
-        new_time = np.empty(B)
-        current, switch_zone = np.empty(B, np.int64), np.empty(B, np.int64)
+        end_state = np.empty_like(state)
+        new_time, next_state = time, state  # in place: each env's row is read before written
+        switch_zone = np.empty(B, np.int64)
         entered = np.zeros(B, np.bool_)
         final = np.empty((B, N, obs_size), np.float32)
         evaluate_outputs = _evaluation_outputs(B, N, obs_size)
@@ -475,11 +478,10 @@ def _make_step(parallel, formulas):
         for b in range(B):
             ready &= steps[b] + 1 < frame_table.shape[0]
         if not ready:
-            return (False, next_state, new_time, current, end_state, info,
+            return (False, end_state, info,
                     np.empty((0, 6), np.int64), np.empty(0, np.int64), obs, rewards, terminated,
-                    truncated, np.empty((0, N, obs_size), np.float32), drawn, separations, min_separation, gaps, collision,
-                    robot_collision, tracking, formation_error, intrusion, task_led,
-                    path_complete)
+                    truncated, np.empty((0, N, obs_size), np.float32), drawn, min_separation,
+                    collision, tracking, formation_error, task_led)
         for chunk in numba.prange(count):  # chunks of environments, each in the order of step
             first, stop = chunk * size, min(B, (chunk + 1) * size)
             weights = _weights(weight_array)  # (here: parfors lose a namedtuple's class)
@@ -530,10 +532,9 @@ def _make_step(parallel, formulas):
                 ended[stopped] = b
                 last[stopped] = final[b]
                 stopped += 1
-        return (True, next_state, new_time, current, end_state, info, switches, ended, obs,
-                rewards, terminated, truncated, last, drawn, separations, min_separation, gaps,
-                collision, robot_collision, tracking, formation_error, intrusion, task_led,
-                path_complete)
+        return (True, end_state, info, switches, ended, obs,
+                rewards, terminated, truncated, last, drawn, min_separation, collision,
+                tracking, formation_error, task_led)
 
     return numba.njit(cache=True, nogil=True, parallel=parallel)(step)
 

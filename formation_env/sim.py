@@ -85,6 +85,9 @@ class Snapshot(NamedTuple):
 # the keys of Simulation.measurements, in the order kernels.evaluate returns them
 MEASUREMENTS = ("separations", "min_separation", "body_gap", "collision", "robot_collision",
                 "tracking_error", "formation_error", "intrusion", "task_led", "path_complete")
+# those that Simulation.transition returns (the batched env's infos), in kernels.step's order
+STEP_MEASUREMENTS = ("min_separation", "collision", "tracking_error", "formation_error",
+                     "task_led")
 
 
 def choose_backend(backend: str | None = None) -> str:
@@ -963,8 +966,8 @@ class Simulation:
         normalised torques, clipped into [-1, 1] in place.
 
         Returns ``(obs, m, rewards, terminated, truncated, end, info, events, final, ended)``:
-        the observations (of the next episode for the ended environments), measurements and
-        rewards of the step; ``end (B, N, 5)`` the state at the step's end; ``info (4, B)``
+        the observations (of the next episode for the ended environments), the measurements of
+        :data:`STEP_MEASUREMENTS` and the rewards of the step; ``end (B, N, 5)`` the state at the step's end; ``info (4, B)``
         int64 rows ``current_zone``, ``active_zone``, ``leader`` and ``steps`` at the step's
         end; the switch events; ``final (E, N, obs_dim)`` the last observations of the
         ``ended`` environments (an index array ``(E,)``), in that order."""
@@ -973,9 +976,10 @@ class Simulation:
         addresses, next_double, compiled = self._compiled_draws()
         p, terms = self.plant, self._plant_terms
         while True:  # the frame table is extended only when a step needs a row past its end
-            (ready, state, time, current, end, info, switches, ended, obs, rewards, terminated,
-             truncated, final, drawn, *values) = kernels.step(
-                self.state, self._heading, action, self.time, self.steps, self.active_zone,
+            (ready, end, info, switches, ended, obs, rewards, terminated, truncated, final,
+             drawn, *values) = kernels.step(
+                self.state, self._heading, action, self.time, self.steps, self.current_zone,
+                self.active_zone,
                 p.mbar_v, p.mbar_w, p.coriolis, p.viscous, p.coulomb, terms["coriolis_on"],
                 terms["friction_on"], self.disturbance, *self._advance_constants,
                 self._frames_to(1), self.leader, self.slots, self.offset_start,
@@ -990,7 +994,6 @@ class Simulation:
                 raise ValueError("transition: needs fewer than FRAME_TABLE_LIMIT steps; use "
                                  "step, evaluate and reset")
             self._frames_to(last)
-        self.state, self.time, self.current_zone = state, time, current
         dt = self.dt
         events = self._events([(b, k * dt, k, z0, z1, l0, l1)
                                for b, k, z0, z1, l0, l1 in switches.tolist()])
@@ -1003,7 +1006,7 @@ class Simulation:
                 self._draw_disturbance(ended, u=u)
             elif missing.any():  # nothing to use: the streams move on
                 self._uniforms(ended[missing], None, drawn.shape[1])
-        return (obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards, terminated,
+        return (obs, dict(zip(STEP_MEASUREMENTS, values, strict=True)), rewards, terminated,
                 truncated, end, info, events, final, ended)
 
     def _compiled_draws(self):
