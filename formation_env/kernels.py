@@ -388,7 +388,7 @@ def _exchange_switch(b, zone, time, leader, slots, active_zone, offset_start, of
 def _restart(b, start, state, time, steps, switch_time, leader, slots, active_zone, current,
              offset_start, offset_target, prior_leader, prior_slots, obs, final):
     """:meth:`Simulation.reset` of environment ``b`` to the scenario's start, from ``start``
-    (``Simulation._restart_template``: the arrays of an environment just reset), except for
+    (``Simulation.restart_template``: the arrays of an environment just reset), except for
     the disturbances (drawn by the caller); its observation row moves to ``final``."""
     (start_state, start_obs, start_slots, start_offset_start, start_offset_target,
      start_prior_slots, start_ints) = start

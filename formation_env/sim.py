@@ -250,7 +250,7 @@ class Simulation:
         self.fused = (self.backend == "numba" and ctl.reform == "exchange"
                       and ctl.leader_rule == "specialist" and ctl.slot_assignment == "exchange"
                       and not self.observe_disturbance)
-        self._restart = None  # the arrays of an environment just reset, see _restart_template
+        self._restart = None  # the arrays of an environment just reset, see restart_template
         self._rng_states = {}  # the generators' state addresses, see _rng_table
         self._no_rngs = np.zeros(B, dtype=np.uintp)  # transition without compiled draws
 
@@ -985,7 +985,7 @@ class Simulation:
                 self._frames_to(1), self.leader, self.slots, self.offset_start,
                 self.offset_target, self.switch_time, self._prior_leader, self._prior_slots,
                 self.specialist, self.shape_offsets, *self._step_constants, max_cycles,
-                *self._restart_template(), next_double, addresses,
+                *self.restart_template(), next_double, addresses,
                 DISTURBANCE_DRAWS * self.num_robots)
             if ready:
                 break
@@ -1018,7 +1018,7 @@ class Simulation:
             return self._no_rngs, _NEXT_DOUBLE, False
         return table
 
-    def _restart_template(self):
+    def restart_template(self):
         """What :meth:`reset` without poses or order writes for an environment, apart from its
         disturbances (the scenario's start: the same every episode), as ``kernels.step``
         takes it: start state, observations, slots, offsets, prior slots and ``(leader,

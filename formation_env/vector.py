@@ -135,7 +135,6 @@ class BatchedFormationEnv:
                                             dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (B, N, 2), dtype=np.float32)
         self._obs = None  # the observations the next actions are chosen from
-        self._start = None  # the first observation after an autoreset, see _first_observations
         # one compiled pass per step (Simulation.transition); its steps stay below max_cycles
         self._fused = self.sim.fused and self.max_cycles < simulation.FRAME_TABLE_LIMIT - 1
 
@@ -199,10 +198,8 @@ class BatchedFormationEnv:
         """Observations of the environments ``ids`` just autoreset.  An autoreset starts from
         the scenario's start (``Simulation.reset`` without poses): the same state, formation and
         zone every time, and the observation depends on nothing else (not on the disturbances
-        drawn), so it is computed once and reused."""
-        if self._start is None:
-            self._start = self.sim.observations(self.sim.snapshot(ids[:1]))[0]
-        return self._start
+        drawn), so it is the one the fused step restarts from (``Simulation.restart_template``)."""
+        return self.sim.restart_template()[1]
 
     def close(self):
         pass
