@@ -90,6 +90,11 @@ def _zone_of(cx, cy, bounds):
     return -1
 
 
+@_inner  # a call: in a parallel kernel an array expression is a parallel region of its own
+def _negative(a):
+    return -a
+
+
 @_inner
 def _weights(w):
     """:class:`measures.RewardWeights` from its fields in an array (numba types a namedtuple
@@ -165,7 +170,7 @@ def _make_advance(parallel, formulas):
         out = np.empty_like(state)
         new_time = np.empty(B)
         current, switch_zone = np.empty(B, np.int64), np.empty(B, np.int64)
-        entered = np.zeros(B, np.bool_)
+        entered = np.empty(B, np.bool_)  # (every env's written; np.zeros: a parallel region)
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
         size = -(-B // chunks) if parallel else B  # chunks of envs, one prange iteration each
         count = -(-B // size)
@@ -338,7 +343,7 @@ def _make_evaluate(parallel, formulas):
         B, N = state.shape[0], state.shape[1]
         memo = heading.reshape(3, B * N)
         outputs = _evaluation_outputs(B, N, obs_size)
-        low = -observation_high
+        low = _negative(observation_high)
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
         size = -(-B // chunks) if parallel else B  # chunks of envs, one prange iteration each
         count = -(-B // size)
@@ -412,6 +417,52 @@ def _restart(b, start, state, time, steps, switch_time, leader, slots, active_zo
                                                               start_ints[2], start_ints[3])
 
 
+@_inner  # a call, not inlined: the serial and the parallel step run the same machine code
+def _step_envs(first, stop, action, weight_array, advance_inputs, advance_constants,
+               advance_outputs, switch, evaluate_inputs, evaluate_constants, evaluate_outputs,
+               ends, restart):
+    """Environments ``first`` to ``stop - 1`` of :func:`step` (its arrays packed in tuples)."""
+    state, torque = advance_inputs[0], advance_inputs[2]
+    torque_limit = advance_constants[3]
+    end_state, new_time, current, switch_zone, entered = advance_outputs
+    (left_zone, old_leader, leader, slots, active_zone, offset_start, offset_target, switch_time,
+     prior_leader, prior_slots, specialist, shape_offsets) = switch
+    obs, collision, path_complete = evaluate_outputs[0], evaluate_outputs[5], evaluate_outputs[11]
+    steps = advance_inputs[4]
+    terminated, truncated, info, max_cycles, terminate_on_collision = ends
+    start, final, rng_states, next_double, drawn, draws = restart
+    N = state.shape[1]
+    weights = _weights(weight_array)
+    for b in range(first, stop):
+        for i in range(N):
+            for k in range(2):  # checks.clip_unit, then the torque [N m]
+                a = action[b, i, k] = ops.clip(action[b, i, k], -1.0, 1.0)
+                torque[b, i, k] = a * torque_limit
+    _advance_envs(first, stop, advance_inputs, advance_constants, advance_outputs)
+    for b in range(first, stop):
+        left_zone[b], old_leader[b] = active_zone[b], leader[b]
+        if entered[b]:
+            _exchange_switch(b, switch_zone[b], new_time, leader, slots, active_zone,
+                             offset_start, offset_target, switch_time, prior_leader,
+                             prior_slots, specialist, shape_offsets)
+    _evaluate_envs(first, stop, evaluate_inputs, evaluate_constants, weights, evaluate_outputs)
+    for b in range(first, stop):
+        end, cut = measures.episode_end(path_complete[b], collision[b], terminate_on_collision,
+                                        steps[b], max_cycles)
+        terminated[b], truncated[b] = end, cut
+        info[0, b], info[1, b], info[2, b], info[3, b] = (current[b], active_zone[b], leader[b],
+                                                          steps[b])
+        for i in range(N):  # the state in place (advance read this env's row already)
+            for k in range(state.shape[2]):
+                state[b, i, k] = end_state[b, i, k]
+        if end or cut:
+            _restart(b, start, state, new_time, steps, switch_time, leader, slots, active_zone,
+                     current, offset_start, offset_target, prior_leader, prior_slots, obs, final)
+            if rng_states[b]:  # the next episode's draws, as uniforms() makes them
+                for k in range(draws):
+                    drawn[b, k] = next_double(rng_states[b])
+
+
 def _make_step(parallel, formulas):
     def step(state, heading, action, time, steps, current, active_zone, mbar_v, mbar_w, coriolis,
              viscous, coulomb, coriolis_on, friction_on, disturbance, disturbed, torque_limit,
@@ -440,40 +491,31 @@ def _make_step(parallel, formulas):
         whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`)
         ``drawn`` (rows of the others undefined), and the measurements the infos carry
         (``sim.STEP_MEASUREMENTS``; returning an array costs Python a box per step).  What
-        the caller reads per
-        switch and per ended environment is listed here, in one serial pass after the
-        parallel one, so that Python does not search the batch for it."""
+        the caller reads per switch and per ended environment is listed here, in one serial
+        pass after the parallel one, so that Python does not search the batch for it.  The
+        environments' work is :func:`_step_envs`, called per chunk: the serial and the parallel
+        kernel run the same compiled code, compiled once (the parallel kernel's own compile
+        fell from 39 s to 10 s here)."""
         B, N = state.shape[0], state.shape[1]
         memo = heading.reshape(3, B * N)
         torque = np.empty((B, N, 2))
         end_state = np.empty_like(state)
-        new_time, next_state = time, state  # in place: each env's row is read before written
+        new_time = time  # in place: each env's time is read before written
         switch_zone = np.empty(B, np.int64)
-        entered = np.zeros(B, np.bool_)
+        entered = np.empty(B, np.bool_)  # (every env's written; np.zeros: a parallel region)
         final = np.empty((B, N, obs_size), np.float32)
-        evaluate_outputs = _evaluation_outputs(B, N, obs_size)
         (obs, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
-         formation_error, intrusion, task_led, path_complete) = evaluate_outputs
+         formation_error, intrusion, task_led, path_complete) = _evaluation_outputs(B, N,
+                                                                                 obs_size)
         terminated, truncated = np.empty(B, np.bool_), np.empty(B, np.bool_)
         info = np.empty((4, B), np.int64)
         left_zone, old_leader = np.empty(B, np.int64), np.empty(B, np.int64)
         drawn = np.empty((B, draws))
-        low = -observation_high
-        no_rates = np.zeros((1, 1, 2))
+        low = _negative(observation_high)
+        no_rates = np.empty((1, 1, 2))  # (not read: no rates)
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
         size = -(-B // chunks) if parallel else B  # chunks of envs, one prange iteration each
         count = -(-B // size)
-        advance_inputs = (state, memo, torque, time, steps, active_zone, mbar_v, mbar_w,
-                          coriolis, viscous, coulomb, disturbance)
-        advance_constants = (coriolis_on, friction_on, disturbed, torque_limit, wheel_radius,
-                             half_axle, d, dt, substeps, zone_bounds, switch_bounds, use_margin)
-        advance_outputs = (end_state, new_time, current, switch_zone, entered)
-        evaluate_inputs = (end_state, memo, frame_table, steps, offset_target, no_rates,
-                           no_rates, no_rates, leader, active_zone, new_time, action)
-        evaluate_constants = (False, d, zone_flags, task_led_table, low, observation_high,
-                              body_gap, reach, path_end, terminate_on_collision)
-        start = (start_state, start_obs, start_slots, start_offset_start, start_offset_target,
-                 start_prior_slots, start_ints)
         ready = True
         for b in range(B):
             ready &= steps[b] + 1 < frame_table.shape[0]
@@ -483,38 +525,30 @@ def _make_step(parallel, formulas):
                     truncated, np.empty((0, N, obs_size), np.float32), drawn, min_separation,
                     collision, tracking, formation_error, task_led)
         for chunk in numba.prange(count):  # chunks of environments, each in the order of step
-            first, stop = chunk * size, min(B, (chunk + 1) * size)
-            weights = _weights(weight_array)  # (here: parfors lose a namedtuple's class)
-            for b in range(first, stop):
-                for i in range(N):
-                    for k in range(2):  # checks.clip_unit, then the torque [N m]
-                        a = action[b, i, k] = ops.clip(action[b, i, k], -1.0, 1.0)
-                        torque[b, i, k] = a * torque_limit
-            _advance_envs(first, stop, advance_inputs, advance_constants, advance_outputs)
-            for b in range(first, stop):
-                left_zone[b], old_leader[b] = active_zone[b], leader[b]
-                if entered[b]:
-                    _exchange_switch(b, switch_zone[b], new_time, leader, slots, active_zone,
-                                     offset_start, offset_target, switch_time, prior_leader,
-                                     prior_slots, specialist, shape_offsets)
-            _evaluate_envs(first, stop, evaluate_inputs, evaluate_constants, weights,
-                           evaluate_outputs)
-            for b in range(first, stop):
-                end, cut = measures.episode_end(path_complete[b], collision[b],
-                                                terminate_on_collision, steps[b], max_cycles)
-                terminated[b], truncated[b] = end, cut
-                info[0, b], info[1, b], info[2, b], info[3, b] = (current[b], active_zone[b],
-                                                                  leader[b], steps[b])
-                for i in range(N):
-                    for k in range(state.shape[2]):
-                        next_state[b, i, k] = end_state[b, i, k]
-                if end or cut:
-                    _restart(b, start, next_state, new_time, steps, switch_time, leader, slots,
-                             active_zone, current, offset_start, offset_target, prior_leader,
-                             prior_slots, obs, final)
-                    if rng_states[b]:  # the next episode's draws, as uniforms() makes them
-                        for k in range(draws):
-                            drawn[b, k] = next_double(rng_states[b])
+            # the tuples built in the chunk: a parallel region takes arrays, not tuples of them
+            advance_inputs = (state, memo, torque, time, steps, active_zone, mbar_v, mbar_w,
+                              coriolis, viscous, coulomb, disturbance)
+            advance_constants = (coriolis_on, friction_on, disturbed, torque_limit,
+                                 wheel_radius, half_axle, d, dt, substeps, zone_bounds,
+                                 switch_bounds, use_margin)
+            advance_outputs = (end_state, new_time, current, switch_zone, entered)
+            switch = (left_zone, old_leader, leader, slots, active_zone, offset_start,
+                      offset_target, switch_time, prior_leader, prior_slots, specialist,
+                      shape_offsets)
+            evaluate_inputs = (end_state, memo, frame_table, steps, offset_target, no_rates,
+                               no_rates, no_rates, leader, active_zone, new_time, action)
+            evaluate_constants = (False, d, zone_flags, task_led_table, low, observation_high,
+                                  body_gap, reach, path_end, terminate_on_collision)
+            evaluate_outputs = (obs, rewards, separations, min_separation, gaps, collision,
+                                robot_collision, tracking, formation_error, intrusion, task_led,
+                                path_complete)
+            ends = (terminated, truncated, info, max_cycles, terminate_on_collision)
+            start = (start_state, start_obs, start_slots, start_offset_start,
+                     start_offset_target, start_prior_slots, start_ints)
+            restart = (start, final, rng_states, next_double, drawn, draws)
+            _step_envs(chunk * size, min(B, (chunk + 1) * size), action, weight_array,
+                       advance_inputs, advance_constants, advance_outputs, switch,
+                       evaluate_inputs, evaluate_constants, evaluate_outputs, ends, restart)
         switched, stopped = 0, 0
         for b in range(B):
             switched += entered[b]
