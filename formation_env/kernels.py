@@ -155,6 +155,10 @@ def _advance_envs(first, stop, inputs, constants, outputs):
         entered[b] = now != -1 and now != active_zone[b]
 
 
+# the serial and the parallel kernel call it: compiled once, the same machine code
+_advance_chunk = _inner(_advance_envs.py_func)
+
+
 def _make_advance(parallel, formulas):
     def advance(state, heading, torque, time, steps, active_zone, mbar_v, mbar_w, coriolis,
                 viscous, coulomb, coriolis_on, friction_on, disturbance, disturbed, torque_limit,
@@ -174,14 +178,14 @@ def _make_advance(parallel, formulas):
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
         size = -(-B // chunks) if parallel else B  # chunks of envs, one prange iteration each
         count = -(-B // size)
-        inputs = (state, memo, torque, time, steps, active_zone, mbar_v, mbar_w, coriolis,
-                  viscous, coulomb, disturbance)
-        constants = (coriolis_on, friction_on, disturbed, torque_limit, wheel_radius, half_axle,
-                     d, dt, substeps, zone_bounds, switch_bounds, use_margin)
-        outputs = (out, new_time, current, switch_zone, entered)
-        for chunk in numba.prange(count):
-            _advance_envs(chunk * size, min(B, (chunk + 1) * size), inputs, constants, outputs)
-        return outputs
+        for chunk in numba.prange(count):  # (the tuples in the chunk: see step)
+            inputs = (state, memo, torque, time, steps, active_zone, mbar_v, mbar_w, coriolis,
+                      viscous, coulomb, disturbance)
+            constants = (coriolis_on, friction_on, disturbed, torque_limit, wheel_radius,
+                         half_axle, d, dt, substeps, zone_bounds, switch_bounds, use_margin)
+            outputs = (out, new_time, current, switch_zone, entered)
+            _advance_chunk(chunk * size, min(B, (chunk + 1) * size), inputs, constants, outputs)
+        return out, new_time, current, switch_zone, entered
 
     return numba.njit(cache=True, nogil=True, parallel=parallel)(advance)
 
@@ -326,6 +330,11 @@ def _evaluation_outputs(B, N, obs_size):
             np.empty(B, np.bool_))
 
 
+@_inner  # the serial and the parallel kernel call it: compiled once, the same machine code
+def _evaluate_chunk(first, stop, inputs, constants, weight_array, outputs):
+    _evaluate_envs(first, stop, inputs, constants, _weights(weight_array), outputs)
+
+
 def _make_evaluate(parallel, formulas):
     def evaluate(state, heading, frame_table, frame_rows, offsets, rate1, rate2, rate3,
                  has_rates, leader, active_zone, time, action, d, zone_flags, task_led_table,
@@ -342,21 +351,25 @@ def _make_evaluate(parallel, formulas):
         (``sim.MEASUREMENTS``)."""
         B, N = state.shape[0], state.shape[1]
         memo = heading.reshape(3, B * N)
-        outputs = _evaluation_outputs(B, N, obs_size)
+        (obs, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
+         formation_error, intrusion, task_led, path_complete) = _evaluation_outputs(B, N,
+                                                                                 obs_size)
         low = _negative(observation_high)
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
         size = -(-B // chunks) if parallel else B  # chunks of envs, one prange iteration each
         count = -(-B // size)
-        inputs = (state, memo, frame_table, frame_rows, offsets, rate1, rate2, rate3, leader,
-                  active_zone, time, action)
-        # (weights apart: parfors take no tuple within a tuple)
-        constants = (has_rates, d, zone_flags, task_led_table, low, observation_high, body_gap,
-                     reach, path_end, terminate_on_collision)
-        for chunk in numba.prange(count):  # each with its own scratch memory
-            weights = _weights(weight_array)  # (here: parfors lose a namedtuple's class)
-            _evaluate_envs(chunk * size, min(B, (chunk + 1) * size), inputs, constants, weights,
-                           outputs)
-        return outputs
+        for chunk in numba.prange(count):  # each with its own scratch memory (tuples: see step)
+            inputs = (state, memo, frame_table, frame_rows, offsets, rate1, rate2, rate3, leader,
+                      active_zone, time, action)
+            constants = (has_rates, d, zone_flags, task_led_table, low, observation_high,
+                         body_gap, reach, path_end, terminate_on_collision)
+            outputs = (obs, rewards, separations, min_separation, gaps, collision,
+                       robot_collision, tracking, formation_error, intrusion, task_led,
+                       path_complete)
+            _evaluate_chunk(chunk * size, min(B, (chunk + 1) * size), inputs, constants,
+                            weight_array, outputs)
+        return (obs, rewards, separations, min_separation, gaps, collision, robot_collision,
+                tracking, formation_error, intrusion, task_led, path_complete)
 
     return numba.njit(cache=True, nogil=True, parallel=parallel)(evaluate)
 
