@@ -14,7 +14,11 @@ undone: a candidate's least distance is computed only until it is known to be be
 clearance where only that matters (the planner's choice is the clear candidate of least total
 duration, else the first that keeps ``min_clearance`` by its score, tried in those orders;
 stagger's delays, tried from the shortest; the most separated delay by branch and bound), and
-exactly where its value is used; a move's bounds are checked until one fails.  The heading
+exactly where its value is used; a move's bounds are checked until one fails.  Stagger looks
+first at the robot and instant where its last least fell below its bound (so that the early
+exits come early), computes a robot's points at an instant only when a distance needs them,
+and skips a pair of robots at an instant where both stand still (before or after their moves)
+in states met before: the same points, whose distances the least holds already.  The heading
 bound is the one place that is not the numpy form's arithmetic: ``atan2`` of the cross and
 dot products, numpy's ``arctan2`` deciding within ``reform.HEADING_MARGIN`` of the bound.
 Rows (environments, patterns, moves) are independent, so :func:`run` shares them over threads.
@@ -58,65 +62,6 @@ def _nearer(least, dx, dy):
 def _below(least, bound):
     """Whether the least squared distance so far is a distance below ``bound`` (or NaN)."""
     return math.sqrt(least) < bound or least != least
-
-
-@numba.njit(nogil=True)
-def _least_gap(ax, ay, bx, by, bound, order):
-    """The least distance between points ``a[p]`` and ``b[p]`` (rows of one robot's
-    points) over every ``p`` (taken in ``order``), or, as soon as it is below ``bound``, a
-    number below it."""
-    least = np.inf
-    for p in order:
-        least, fell = _nearer(least, ax[p] - bx[p], ay[p] - by[p])
-        if fell and _below(least, bound):
-            return math.sqrt(least)
-    return math.sqrt(least)
-
-
-@numba.njit(nogil=True, inline="always")  # (as the loops it replaced: no call's reference counts)
-def _nearest_placed(x, y, held_x, held_y, chosen, bound, order):
-    """The least distance between a robot's points ``x, y`` and those of every robot placed
-    (``chosen >= 0``; rows of ``held_x, held_y``), or, as soon as it is below ``bound``, a
-    number below it."""
-    near = np.inf
-    for j in range(chosen.shape[0]):
-        if chosen[j] >= 0:
-            near = _nan_min(near, _least_gap(x, y, held_x[j], held_y[j], bound, order))
-            if not near >= bound:
-                break
-    return near
-
-
-@numba.njit(nogil=True)
-def _robot_points(r, i, begin, start, target, windows, move, base, turn, turning, d, t,
-                  segment, out_x, out_y):
-    """Robot ``i`` of row ``r`` starting ``begin`` seconds late: its segment points over the
-    grid ``t`` into ``out_x, out_y`` ``(len(segment) * G,)`` (stagger's layout).  Before its
-    start and after its end it stands still: the point of progress 0 or 1, computed once."""
-    G = t.shape[0]
-    m = move[r, i]
-    ends = np.full(8, np.nan)  # the points at progress 0 and 1, once computed
-    for g in range(G):
-        v = (t[g] - begin) / max(m, 1e-9)
-        v = v if v > 0.0 else 0.0  # np.clip(v, 0, 1)
-        v = v if v < 1.0 else 1.0
-        frac = v if m > 0.0 else 1.0
-        end = 0 if frac == 0.0 else (4 if frac == 1.0 else -1)
-        if end >= 0 and ends[end] == ends[end]:
-            px, py, cx, cy = ends[end], ends[end + 1], ends[end + 2], ends[end + 3]
-        else:
-            px, py, cx, cy = _point(
-                start[r, i, 0], start[r, i, 1], target[r, i, 0], target[r, i, 1],
-                windows[r, i, 0, 0], windows[r, i, 0, 1], windows[r, i, 1, 0],
-                windows[r, i, 1, 1], m, base[r, i, 0], base[r, i, 1], turn[r], turning, frac,
-                d)
-            if end >= 0:
-                ends[end], ends[end + 1], ends[end + 2], ends[end + 3] = px, py, cx, cy
-        ax, ay = px - cx, py - cy
-        for k in range(segment.shape[0]):
-            f = segment[k]
-            out_x[k * G + g] = cx + f * ax
-            out_y[k * G + g] = cy + f * ay
 
 
 @numba.njit(nogil=True)
@@ -209,18 +154,18 @@ def _make(digest):
         assert digest  # the sources' digest: in the closure, so in numba's cache key
         R, n = move.shape
         K, S = delays.shape[0], segment.shape[0]
-        P = S * samples
         t = np.empty(samples)
         cand = np.empty(K)
-        first_x, first_y = np.empty((n, P)), np.empty((n, P))
-        held_x, held_y = np.empty((n, P)), np.empty((n, P))
-        mine_x, mine_y = np.empty((K, P)), np.empty((K, P))
+        # each robot's segment points at each delay and grid instant, computed when first
+        # visited: those after an early exit are not (the loops are written out here: a call
+        # per instant would cost its arrays' reference counts)
+        pts_x, pts_y = np.empty((n, K, samples, S)), np.empty((n, K, samples, S))
+        # -1: not yet computed, 0 or 1: standing still at progress 0 or 1, 2: moving
+        state = np.empty((n, K, samples), np.int8)
+        ends = np.empty((n, 2, 4))  # each robot's points at progress 0 and 1, once computed
+        known = np.empty((n, 2), np.bool_)
         low = np.empty(K)
         chosen = np.empty(n, np.int64)
-        porder = np.empty(P, np.int64)  # the grid instants in order, each with its segment
-        for q in range(samples):
-            for k in range(S):
-                porder[q * S + k] = k * samples + order[q]
         for r in rows:
             if n < 2:
                 continue
@@ -236,11 +181,9 @@ def _make(digest):
             for g in range(samples):
                 t[g] = g * step
             t[samples - 1] = stop
+            state[:] = -1
+            known[:] = False
             for i in range(n):
-                _robot_points(r, i, cand[0], start, target, windows, move, base, turn, turning,
-                             d, t, segment, first_x[i], first_y[i])
-                held_x[i, :] = first_x[i, :]
-                held_y[i, :] = first_y[i, :]
                 chosen[i] = 0 if move[r, i] <= 0.0 else -1
             rank = np.argsort(-move[r], kind="mergesort")  # stable: the longest move first
             for q in range(n):
@@ -253,38 +196,104 @@ def _make(digest):
                 if not some:
                     chosen[i] = 0
                     continue
-                # at no delay, against every robot placed (at its delay)
-                near = _nearest_placed(first_x[i], first_y[i], held_x, held_y, chosen,
-                                       clearance, porder)
-                if near >= clearance:
-                    chosen[i] = 0
-                    continue
-                low[0] = near  # each delay's least distance, or a number above it
-                mine_x[0, :] = first_x[i, :]
-                mine_y[0, :] = first_y[i, :]
-                pick = -1
-                for k in range(1, K):  # the least delay that keeps clear
-                    _robot_points(r, i, cand[k], start, target, windows, move, base, turn,
-                                  turning, d, t, segment, mine_x[k], mine_y[k])
-                    near = _nearest_placed(mine_x[k], mine_y[k], held_x, held_y, chosen,
-                                           clearance, porder)
-                    low[k] = near
-                    if near >= clearance:
-                        pick = k
-                        break
-                if pick < 0:  # none: the delay that keeps farthest (np.argmax: the first)
-                    most = -np.inf
-                    for k in range(K - 1, -1, -1):  # each before the last best: ties win
-                        if low[k] < most:  # its least is below already
+                # the delays tried: from no delay up, until one keeps clear; if none does, the
+                # one that keeps farthest (np.argmax: the first of equal ones), by branch and
+                # bound: first the delay whose least fell below the clearance at the largest
+                # distance (likely far apart: a high bound for the others), then the others
+                # from the last
+                pick, k, climbing, most, opening, opened = -1, 0, True, -np.inf, -1, False
+                wj, wg = -1, 0  # where the last least fell below its bound
+                while k >= 0:
+                    if not climbing and (low[k] < most or (k == opening and opened)):
+                        k -= 1  # its least is below already, or known
+                        continue
+                    bound = clearance if climbing else most
+                    # the least distance between robot i at delay k and every robot placed
+                    # (at its delay), or, as soon as it is below bound, a number below it
+                    near = np.inf
+                    for jj in range(-1, n):  # the last robot and instant found below first
+                        j = wj if jj < 0 else jj
+                        if j < 0 or (jj >= 0 and j == wj):
                             continue
-                        near = _nearest_placed(mine_x[k], mine_y[k], held_x, held_y,
-                                               chosen, most, porder)
-                        if near >= most:  # computed to the end: exact
+                        c = chosen[j]
+                        if c < 0:
+                            continue
+                        least = np.inf
+                        seen = 0  # the pairs of still states met (bits): the same points
+                        for p in range(-1, order.shape[0]):  # the instants, coarse to fine
+                            if p < 0 and j != wj:
+                                continue
+                            g = wg if p < 0 else order[p]
+                            for w in range(2):  # robot i's points there, robot j's
+                                h, kh = (i, k) if w == 0 else (j, c)
+                                if state[h, kh, g] >= 0:
+                                    continue
+                                m = move[r, h]
+                                v = (t[g] - cand[kh]) / max(m, 1e-9)
+                                v = v if v > 0.0 else 0.0  # np.clip(v, 0, 1)
+                                v = v if v < 1.0 else 1.0
+                                frac = v if m > 0.0 else 1.0
+                                end = 0 if frac == 0.0 else (1 if frac == 1.0 else -1)
+                                if end >= 0 and known[h, end]:  # standing still
+                                    px, py = ends[h, end, 0], ends[h, end, 1]
+                                    cx, cy = ends[h, end, 2], ends[h, end, 3]
+                                else:
+                                    px, py, cx, cy = _point(
+                                        start[r, h, 0], start[r, h, 1], target[r, h, 0],
+                                        target[r, h, 1], windows[r, h, 0, 0],
+                                        windows[r, h, 0, 1], windows[r, h, 1, 0],
+                                        windows[r, h, 1, 1], m, base[r, h, 0], base[r, h, 1],
+                                        turn[r], turning, frac, d)
+                                    if end >= 0:
+                                        known[h, end] = True
+                                        ends[h, end, 0], ends[h, end, 1] = px, py
+                                        ends[h, end, 2], ends[h, end, 3] = cx, cy
+                                ax, ay = px - cx, py - cy
+                                for s in range(S):
+                                    f = segment[s]
+                                    pts_x[h, kh, g, s] = cx + f * ax
+                                    pts_y[h, kh, g, s] = cy + f * ay
+                                state[h, kh, g] = end if end >= 0 else 2
+                            si, sj = state[i, k, g], state[j, c, g]
+                            if si < 2 and sj < 2:  # both still: seen, their distances are
+                                bit = 1 << (2 * si + sj)  # the least already (or NaN, gone)
+                                if seen & bit:
+                                    continue
+                                seen |= bit
+                            below = False
+                            for s in range(S):
+                                least, fell = _nearer(least, pts_x[i, k, g, s] - pts_x[j, c, g, s],
+                                                      pts_y[i, k, g, s] - pts_y[j, c, g, s])
+                                if fell and _below(least, bound):
+                                    below = True
+                                    break
+                            if below:
+                                wj, wg = j, g
+                                break
+                        near = _nan_min(near, math.sqrt(least))
+                        if not near >= bound:
+                            break
+                    if climbing:
+                        low[k] = near  # each delay's least distance, or a number above it
+                        if near >= clearance:
+                            pick = k
+                            break
+                        k += 1
+                        if k == K:
+                            climbing, opening = False, K - 1
+                            for h in range(K - 2, -1, -1):
+                                if low[h] > low[opening]:
+                                    opening = h
+                            k = opening
+                    else:
+                        # computed to the end: exact (equal ones: the first delay)
+                        if near > most or (near == most and k < pick):
                             most, pick = near, k
+                        if k == opening and not opened:
+                            opened, k = True, K - 1
+                        else:
+                            k -= 1
                 chosen[i] = pick
-                if pick > 0:
-                    held_x[i, :] = mine_x[pick, :]
-                    held_y[i, :] = mine_y[pick, :]
             for i in range(n):
                 delay[r, i] = cand[chosen[i]]
 
