@@ -66,40 +66,60 @@ def _below(least, bound):
 
 @numba.njit(nogil=True)
 def _separation(c, e, start, target, windows, duration, total, base, turn, turning, d,
-               grid, segment, bound, cx, cy, ax, ay, order):
+                grid, segment, bound, order, cx, cy, ax, ay, visit, after, done, ends, seen,
+                witness):
     """The least distance of candidate ``c`` of row ``e`` (``reform._separation`` of its
     points over the grid, its instants taken in ``order``), or, as soon as it is below
-    ``bound``, a number below it."""
+    ``bound``, a number below it, and then the instant and pair where it fell below in
+    ``witness`` (looked at first where ``witness[0] >= 0``).  ``cx, cy, ax, ay, visit, after,
+    done (N,)``, ``ends (N, 4)`` and ``seen (N, N)`` are room for the loop: a robot's point is
+    computed when a pair needs it, once per instant (``visit``), and after its move
+    (``after``) once (``done``, ``ends``); a pair of robots both after their moves is looked at
+    once (``seen``: the same points, whose distances the least holds already)."""
     N = duration.shape[2]
     least = np.inf
-    done = np.zeros(N, np.bool_)  # robots whose point at the end of their move is in ends
-    ends = np.empty((N, 4))
-    for g in order:
+    done[:] = False
+    seen[:] = False
+    visit[:] = -2
+    for p in range(-1, order.shape[0]):
+        if p < 0 and witness[0] < 0:
+            continue
+        g = witness[0] if p < 0 else order[p]
         tg = grid[g] * total[c, e]
-        for i in range(N):
-            T = duration[c, e, i]
-            frac = tg / max(T, 1e-9) if T > 0.0 else 1.0
-            tau = frac if (frac < 1.0 or frac != frac) else 1.0  # np.minimum(frac, 1)
-            if tau == 1.0 and done[i]:  # after its move: where it ended
-                px, py, x, y = ends[i, 0], ends[i, 1], ends[i, 2], ends[i, 3]
-            else:
-                px, py, x, y = _point(
-                    start[e, i, 0], start[e, i, 1], target[e, i, 0], target[e, i, 1],
-                    windows[c, e, i, 0, 0], windows[c, e, i, 0, 1], windows[c, e, i, 1, 0],
-                    windows[c, e, i, 1, 1], T, base[e, i, 0], base[e, i, 1], turn[e],
-                    turning, tau, d)
-                if tau == 1.0:
-                    done[i] = True
-                    ends[i, 0], ends[i, 1], ends[i, 2], ends[i, 3] = px, py, x, y
-            cx[i], cy[i], ax[i], ay[i] = x, y, px - x, py - y
-        for k in range(segment.shape[0]):
-            f = segment[k]
-            for i in range(N):
-                xi, yi = cx[i] + f * ax[i], cy[i] + f * ay[i]
-                for j in range(i + 1, N):
-                    least, fell = _nearer(least, xi - (cx[j] + f * ax[j]),
-                                          yi - (cy[j] + f * ay[j]))
+        for i in range(N - 1 if p >= 0 else 1):
+            for j in range(i + 1, N if p >= 0 else i + 2):
+                a, b = (witness[1], witness[2]) if p < 0 else (i, j)
+                for w in range(2):  # their points at this instant, if not yet there
+                    h = a if w == 0 else b
+                    if visit[h] == p:
+                        continue
+                    visit[h] = p
+                    T = duration[c, e, h]
+                    frac = tg / max(T, 1e-9) if T > 0.0 else 1.0
+                    tau = frac if (frac < 1.0 or frac != frac) else 1.0  # np.minimum(frac, 1)
+                    after[h] = tau == 1.0
+                    if after[h] and done[h]:  # after its move: where it ended
+                        px, py, x, y = ends[h, 0], ends[h, 1], ends[h, 2], ends[h, 3]
+                    else:
+                        px, py, x, y = _point(
+                            start[e, h, 0], start[e, h, 1], target[e, h, 0], target[e, h, 1],
+                            windows[c, e, h, 0, 0], windows[c, e, h, 0, 1],
+                            windows[c, e, h, 1, 0], windows[c, e, h, 1, 1], T, base[e, h, 0],
+                            base[e, h, 1], turn[e], turning, tau, d)
+                        if after[h]:
+                            done[h] = True
+                            ends[h, 0], ends[h, 1], ends[h, 2], ends[h, 3] = px, py, x, y
+                    cx[h], cy[h], ax[h], ay[h] = x, y, px - x, py - y
+                if after[a] and after[b]:
+                    if seen[a, b]:
+                        continue
+                    seen[a, b] = True
+                for k in range(segment.shape[0]):
+                    f = segment[k]
+                    least, fell = _nearer(least, (cx[a] + f * ax[a]) - (cx[b] + f * ax[b]),
+                                          (cy[a] + f * ay[a]) - (cy[b] + f * ay[b]))
                     if fell and _below(least, bound):
+                        witness[0], witness[1], witness[2] = g, a, b
                         return math.sqrt(least)
     return math.sqrt(least)
 
@@ -303,17 +323,21 @@ def _make(digest):
         """For each row ``e`` of ``rows``, ``reform._best`` of the candidates' separations into
         ``best[e]`` and the chosen one's separation into ``sep[best[e], e]``: the clear
         candidate (``>= clearance[e]``) of least total duration (the first of equal ones),
-        else the first of those that keep ``min_clearance[e]`` by their score ``1e4 + total``;
-        separations are computed only as far as that needs.  Where neither exists (or the
-        totals are too long for those scores to order the tiers), ``best[e] = -1`` and every
-        candidate's separation is in ``sep[:, e]``."""
+        else the first of those that keep ``min_clearance[e]`` by their score ``1e4 + total``,
+        else the first of least score ``1e6 - 1e3 separation + total / 1e3``; separations are
+        computed only as far as that needs.  Where the totals are too long for those scores
+        to order the tiers (or a separation is NaN), ``best[e] = -1`` and every candidate's
+        separation is in ``sep[:, e]``."""
         assert digest
         C, E, N = duration.shape
         cx, cy, ax, ay = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+        visit, after, done = np.empty(N, np.int64), np.empty(N, np.bool_), np.empty(N, np.bool_)
+        ends, seen, witness = np.empty((N, 4)), np.empty((N, N), np.bool_), np.empty(3, np.int64)
         low = np.empty(C)  # each candidate's separation, or a number above it below clearance
         near_score = np.empty(C)
         for e in rows:
             best[e] = -1
+            witness[0] = -1
             longest = total[0, e]
             for c in range(C):
                 longest = max(longest, total[c, e])
@@ -323,8 +347,9 @@ def _make(digest):
             if longest < 1e4 and 1e4 + longest < 1e6 - 1e3 * min_clearance[e]:
                 for c in np.argsort(total[:, e], kind="mergesort"):
                     low[c] = _separation(c, e, start, target, windows, duration, total, base,
-                                         turn, turning, d, grid, segment, clearance[e], cx, cy,
-                                         ax, ay, order)
+                                         turn, turning, d, grid, segment, clearance[e], order, cx,
+                                         cy, ax, ay, visit, after, done, ends, seen,
+                                         witness)
                     if low[c] >= clearance[e]:
                         best[e], sep[c, e] = c, low[c]
                         break
@@ -334,17 +359,42 @@ def _make(digest):
                     if low[c] < min_clearance[e]:  # below it already
                         continue
                     s = _separation(c, e, start, target, windows, duration, total, base,
-                                    turn, turning, d, grid, segment, min_clearance[e], cx, cy,
-                                    ax, ay, order)
+                                    turn, turning, d, grid, segment, min_clearance[e], order, cx,
+                                    cy, ax, ay, visit, after, done, ends, seen, witness)
                     if s >= min_clearance[e]:
                         best[e], sep[c, e] = c, s
                         break
+                    low[c] = s  # (a number above its separation: below low[c])
                 if best[e] >= 0:
+                    continue
+                # none keeps min_clearance: the least score 1e6 - 1e3 separation + total / 1e3
+                # (np.argmin: the first of equal ones), by branch and bound from the largest
+                # bound on the separation.  A candidate whose separation is below that of equal
+                # score to the least so far, less 1e-6 m (1e-3 in the score, against rounding
+                # errors of some 1e-10), scores above it: its separation is left undone.
+                most, least_score, pick, nan = -np.inf, np.inf, -1, False
+                for c in np.argsort(-low, kind="mergesort"):
+                    if pick >= 0:
+                        most = (1e6 + total[c, e] * 1e-3 - least_score) * 1e-3 - 1e-6
+                        if low[c] < most:
+                            continue
+                    s = _separation(c, e, start, target, windows, duration, total, base,
+                                    turn, turning, d, grid, segment, most, order, cx, cy, ax,
+                                    ay, visit, after, done, ends, seen, witness)
+                    if s != s:
+                        nan = True
+                        break
+                    if s >= most:  # computed to the end: exact
+                        score = 1e6 - s * 1e3 + total[c, e] * 1e-3
+                        if score < least_score or (score == least_score and c < pick):
+                            least_score, pick, sep[c, e] = score, c, s
+                if not nan:
+                    best[e] = pick
                     continue
             for c in range(C):
                 sep[c, e] = _separation(c, e, start, target, windows, duration, total, base,
-                                        turn, turning, d, grid, segment, -np.inf, cx, cy, ax,
-                                        ay, order)
+                                        turn, turning, d, grid, segment, -np.inf, order, cx, cy, ax,
+                                        ay, visit, after, done, ends, seen, witness)
 
     return stagger, choose, bounds_held
 
