@@ -273,19 +273,31 @@ def _pattern_windows(start, target, speed=None, bounds=None):
     return np.concatenate([fixed, x_first[None], y_first[None]])
 
 
+@ops.elementwise(inline=False)
+def _axis_curve(start, target, begin, end, tau):
+    """One axis of :func:`_curve` (per element): the offset from ``start`` to ``target`` at
+    fraction ``tau`` of the plan, the axis moving over ``[begin, end]`` (:func:`axis_profile`),
+    and the duration-free rates ``s1 gap, s2 gap, s3 gap`` (``s_k`` the progress's rates in
+    ``tau``, ``gap = target - start``)."""
+    width = ops.select(end > begin, end - begin, 1.0)  # unset windows (no plan): any width
+    s, s1, s2, s3 = _progress((tau - begin) / width, RAMP)
+    gap = target - start
+    return (start + s * gap, s1 / width * gap, s2 / (width * width) * gap,
+            s3 / (width * width * width) * gap)
+
+
 def _curve(start, target, windows, tau, base, turn):
     """The duration-free part of :func:`reference_profile`: the axle-midpoint curve ``c0``,
-    the frame's own velocity there (``rigid``), the progress rates ``(s1, s2, s3)`` in ``tau``
-    and the moves ``gap``; the curve's rates are ``rigid + s1 gap / T``, ``s2 gap / T^2`` and
-    ``s3 gap / T^3``."""
-    s, s1, s2, s3 = axis_profile(tau[..., None], windows)
-    gap = target - start
-    c0 = start + s * gap
+    the frame's own velocity there (``rigid``) and the rates ``(g1, g2, g3) = (s1, s2, s3) gap``
+    (:func:`_axis_curve`); the curve's rates are ``rigid + g1 / T``, ``g2 / T^2`` and
+    ``g3 / T^3``.  (``reform_kernels.curve`` is its compiled form.)"""
+    c0, g1, g2, g3 = _axis_curve(start, target, windows[..., 0], windows[..., 1],
+                                 tau[..., None])
     rigid = base + 0.0 * c0
     if turn is not None:
         w = np.asarray(turn, dtype=float)[..., None]
         rigid = np.stack([base[..., 0] - w * c0[..., 1], base[..., 1] + w * c0[..., 0]], -1)
-    return c0, rigid, (s1, s2, s3), gap
+    return c0, rigid, (g1, g2, g3)
 
 
 def reference_profile(start, target, windows, T, base, d, tau, turn=None):
@@ -298,9 +310,9 @@ def reference_profile(start, target, windows, T, base, d, tau, turn=None):
     b_y + w x)``; the planned rates add to that (the rotation's acceleration terms are left
     out: the torque bound has margin for them).  Offsets are relative to the moving frame."""
     Tn = np.maximum(T, 1e-9)[..., None]
-    c0, rigid, (s1, s2, s3), gap = _curve(start, target, windows, tau, base, turn)
-    c1 = rigid + s1 * gap / Tn
-    c2, c3 = s2 * gap / Tn**2, s3 * gap / Tn**3
+    c0, rigid, (g1, g2, g3) = _curve(start, target, windows, tau, base, turn)
+    c1 = rigid + g1 / Tn
+    c2, c3 = g2 / Tn**2, g3 / Tn**3
     return formation.unicycle_reference(c0, c1, c2, c3, d), c0, rigid
 
 
@@ -631,11 +643,9 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
         col = [x[first % M][:, None] for x in inputs]  # (U, 1, size): a row of one robot each
         per = Bounds(col[3][..., 0], col[4][..., 0], bounds.max_heading, col[5][..., 0],
                      bounds.max_torque, bounds.clearance, bounds.min_clearance)
-        c0, rigid, (s1, s2, s3), gap = _curve(
-            col[0], col[1], timing.reshape(P * M, 1, 2, 2)[first], GRID[:, None, None],
-            col[2], None if turn is None else col[6][:, 0, 0])
+        rigid, rates = _curve_of_moves(col[0], col[1], timing.reshape(P * M, 1, 2, 2)[first],
+                                       col[2], None if turn is None else col[6][:, 0, 0])
         frame = np.arctan2(rigid[..., 1], rigid[..., 0])  # (G, U, 1)
-        rates = (s1 * gap, s2 * gap, s3 * gap)
         lo = np.full((len(first), 1), -1)  # infeasible (or below the grid)
         hi = np.full((len(first), 1), len(DURATIONS) - 1)  # feasible, or the longest duration
         while (hi - lo > 1).any():
@@ -675,6 +685,23 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     e = np.arange(E)
     best = _best(separation, total, bounds.clearance, bounds.min_clearance)
     return Plan(duration[best, e], windows[best, e], separation[best, e], best)
+
+
+def _curve_of_moves(start, target, windows, base, turn):
+    """:func:`_curve`'s ``rigid`` and rates ``(G, U, 1, 2)`` over :data:`GRID` for ``U`` moves
+    (``start, target, base (U, 1, 2)``, ``windows (U, 1, 2, 2)``, ``turn (U,)`` or None),
+    compiled (``reform_kernels.curve``, the same bits) where the loops apply."""
+    U = len(start)
+    turns = np.zeros(U) if turn is None else np.asarray(turn, dtype=float)
+    arrays = [np.ascontiguousarray(a, dtype=float).reshape(U, -1)
+              for a in (start, target, windows, base)]
+    if _kernels is None or not all(np.isfinite(a).all() for a in (*arrays, turns)):
+        _, rigid, rates = _curve(start, target, windows, GRID[:, None, None], base, turn)
+        return rigid, rates
+    out = [np.empty((len(GRID), U, 1, 2)) for _ in range(4)]
+    _kernels.run(_kernels._curve, U, *arrays, np.ascontiguousarray(turns), turn is not None,
+                 GRID, *out)
+    return out[0], tuple(out[1:])
 
 
 def _best(separation, total, clearance, min_clearance):

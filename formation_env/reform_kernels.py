@@ -39,7 +39,7 @@ import numpy as np
 
 from formation_env import control, formation, kernels, ops, reform
 
-_point = reform._point
+_point, _axis_curve = reform._point, reform._axis_curve
 
 
 @numba.njit(nogil=True, inline="always")
@@ -397,7 +397,30 @@ def _make(digest):
                                         turn, turning, d, grid, segment, -np.inf, order, cx, cy, ax,
                                         ay, visit, after, done, ends, seen, witness)
 
-    return stagger, choose, bounds_held
+    @numba.njit(cache=True, nogil=True)
+    def curve(rows, start, target, windows, base, turn, turning, grid, rigid, g1, g2, g3):
+        """``reform._curve`` of the moves ``rows`` over ``grid`` (``start, target, base
+        (U, 2)``, ``windows (U, 4)`` = ``[axis, (begin, end)]``, ``turn (U,)``): the frame's
+        velocity ``rigid`` and the rates ``g1, g2, g3`` into ``(G, U, 1, 2)``
+        (:func:`reform._axis_curve` per axis)."""
+        assert digest
+        for u in rows:
+            for g in range(grid.shape[0]):
+                cx, rx1, rx2, rx3 = _axis_curve(start[u, 0], target[u, 0], windows[u, 0],
+                                                windows[u, 1], grid[g])
+                cy, ry1, ry2, ry3 = _axis_curve(start[u, 1], target[u, 1], windows[u, 2],
+                                                windows[u, 3], grid[g])
+                if turning:
+                    rigid[g, u, 0, 0] = base[u, 0] - turn[u] * cy
+                    rigid[g, u, 0, 1] = base[u, 1] + turn[u] * cx
+                else:
+                    rigid[g, u, 0, 0] = base[u, 0] + 0.0 * cx
+                    rigid[g, u, 0, 1] = base[u, 1] + 0.0 * cy
+                g1[g, u, 0, 0], g1[g, u, 0, 1] = rx1, ry1
+                g2[g, u, 0, 0], g2[g, u, 0, 1] = rx2, ry2
+                g3[g, u, 0, 0], g3[g, u, 0, 1] = rx3, ry3
+
+    return stagger, choose, bounds_held, curve
 
 
 # numba's cache of a function sees changes to its own file only: the loops are closures over a
@@ -405,7 +428,7 @@ def _make(digest):
 _SOURCES = int.from_bytes(hashlib.sha256(b"".join(
     Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7],
     "little")
-_stagger, _choose, _bounds_held = _make(_SOURCES)
+_stagger, _choose, _bounds_held, _curve = _make(_SOURCES)
 _pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the rows
 
 
