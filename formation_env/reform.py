@@ -638,7 +638,8 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
         timing = windows.reshape(P, E * N, 4)[:, m]  # (P, M, 4)
         columns = np.concatenate([np.broadcast_to(x, (P,) + x.shape) for x in inputs]
                                  + [timing], -1).reshape(P * M, -1)
-        _, first, which = np.unique(columns.view(np.uint64), axis=0, return_index=True,
+        rows = np.ascontiguousarray(columns).view(np.dtype((np.void, 8 * columns.shape[1])))
+        _, first, which = np.unique(rows.ravel(), return_index=True,
                                     return_inverse=True)  # the same bits: the same column
         col = [x[first % M][:, None] for x in inputs]  # (U, 1, size): a row of one robot each
         per = Bounds(col[3][..., 0], col[4][..., 0], bounds.max_heading, col[5][..., 0],
