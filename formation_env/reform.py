@@ -25,13 +25,14 @@ Pure batched functions, each row of a batch planned on its own (the same bits al
 batch: ``tests/test_reform.py`` replays plans recorded from the first, unbatched version), so
 :func:`plan` keeps the plans of recent distinct rows.  With numba (the ``fast`` extra) the
 planner's loops are compiled (:mod:`formation_env.reform_kernels`: :func:`stagger`, the choice
-among the candidates, and the bisection's bounds, whose heading numpy's ``arctan2`` decides
-where the compiled angle is within :data:`HEADING_MARGIN` of the bound) and compute a
-separation only as far as the choice needs it; the per-element reference point
-:func:`_point` is the formula of both forms, which give the same bits (tested on the recorded
-plans).  The simulation (``sim.py``) keeps the plan (``duration``, ``windows``, and a prior
-plan it waits for) and evaluates :func:`planned_offsets` (the ``ops.elementwise`` formula
-:func:`planned_axis`) every step, which both backends consume (``Simulation.slot_offsets``).
+among the candidates, and the bisection's curve and bounds, whose heading numpy's ``arctan2``
+decides where the compiled angle is within :data:`HEADING_MARGIN` of the bound) and compute a
+separation only as far as the choice needs it; the per-element reference point :func:`_point`
+and the bisection's curve :func:`_axis_curve` are the formulas of both forms, which give the
+same bits (tested on the recorded plans).  The simulation (``sim.py``) keeps the plan
+(``duration``, ``windows``, and a prior plan it waits for) and evaluates
+:func:`planned_offsets` (the ``ops.elementwise`` formula :func:`planned_axis`) every step,
+which both backends consume (``Simulation.slot_offsets``).
 """
 
 from __future__ import annotations

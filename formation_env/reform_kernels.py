@@ -1,27 +1,27 @@
 """Compiled loops of the re-formation planner (numba): :func:`formation_env.reform.stagger`,
-the choice among :func:`formation_env.reform.plan`'s candidates and the bisection's bounds
-(``reform._feasible``), the same bits as their numpy forms (``tests/test_reform.py`` replays
-the recorded plans through both).
+the choice among :func:`formation_env.reform.plan`'s candidates and the bisection's curve
+(``reform._curve``) and bounds (``reform._feasible``), the same bits as their numpy forms
+(``tests/test_reform.py`` replays the recorded plans through both).
 
 Nothing here is a formula: a robot's reference point and axle midpoint are
-:func:`formation_env.reform._point` (the ``ops.elementwise`` formula the numpy forms evaluate
-on arrays), the points between them are ``c0 + f (point - c0)`` for ``f`` in
-:data:`reform.SEGMENT`, distances are compared squared (``0 + dx^2 + dy^2``, the numpy forms'
-order) and the square root comes after the least (sqrt being rounded correctly and monotone),
-so the loops give the numpy forms' numbers in any order; the bounds are
-``formation.reference_rates`` and ``control.wheel_torques``.  What the loops add is work left
-undone: a candidate's least distance is computed only until it is known to be below the
-clearance where only that matters (the planner's choice is the clear candidate of least total
-duration, else the first that keeps ``min_clearance`` by its score, tried in those orders,
-else the one of least score by branch and bound; stagger's delays, tried from the shortest;
-the most separated delay by branch and bound), and exactly where its value is used; a move's
-bounds are checked until one fails.  The distances look first at the pair and instant where
-the last least fell below its bound (so that the early exits come early), compute a robot's
-points at an instant only when a distance needs them, and skip a pair of robots at an instant
-where both stand still (after their moves, or in stagger before them) in states met before:
-the same points, whose distances the least holds already.  The heading
-bound is the one place that is not the numpy form's arithmetic: ``atan2`` of the cross and
-dot products, numpy's ``arctan2`` deciding within ``reform.HEADING_MARGIN`` of the bound.
+:func:`formation_env.reform._point` and the bisection's curve ``reform._axis_curve`` (the
+``ops.elementwise`` formulas the numpy forms evaluate on arrays), the points between them are
+``c0 + f (point - c0)`` for ``f`` in :data:`reform.SEGMENT`, distances are compared squared
+(``0 + dx^2 + dy^2``, the numpy forms' order) and the square root comes after the least (sqrt
+being rounded correctly and monotone), so the loops give the numpy forms' numbers in any order;
+the bounds are ``formation.reference_rates`` and ``control.wheel_torques``.  What the loops add
+is work left undone: a candidate's least distance is computed only until it is known to be
+below the clearance where only that matters (the planner's choice is the clear candidate of
+least total duration, else the first that keeps ``min_clearance`` by its score, tried in those
+orders, else the one of least score by branch and bound; stagger's delays, tried from the
+shortest; the most separated delay by branch and bound), and exactly where its value is used; a
+move's bounds are checked until one fails.  The distances look first at the pair and instant
+where the last least fell below its bound (so that the early exits come early), compute a
+robot's points at an instant only when a distance needs them, and skip a pair of robots at an
+instant where both stand still (after their moves, or in stagger before them) in states met
+before: the same points, whose distances the least holds already.  The heading bound is the one
+place that is not the numpy form's arithmetic: ``atan2`` of the cross and dot products, numpy's
+``arctan2`` deciding within ``reform.HEADING_MARGIN`` of the bound.
 Rows (environments, patterns, moves) are independent, so :func:`run` shares them over threads.
 The inputs must be finite (``reform`` checks, else plans with numpy).
 """
