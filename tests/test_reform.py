@@ -411,3 +411,37 @@ def test_compiled_and_numpy_planners_give_the_recorded_bits(monkeypatch, threads
         (args[0], args[1], np.zeros((1, len(args[0]), args[0].shape[1], 2, 2)),
          np.ones((1, len(args[0]), args[0].shape[1])), np.ones((1, len(args[0]))),
          args[2]))], args[3], args[5], args[6]) is None
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_compiled_and_numpy_planners_agree_with_each_other(monkeypatch, threads):
+    """The compiled loops and the numpy forms give each other's bits on the recorded switches,
+    whatever this machine's numpy gives for the recording's ``1.03 ** k`` and ``arctan2``
+    (the recorded outputs are one machine's): the plans, and stagger's delays on their own
+    (its early exits, skipped pairs and branch and bound leave work undone, not numbers)."""
+    kernels = pytest.importorskip("formation_env.reform_kernels")
+    monkeypatch.setattr(kernels.kernels, "threads", lambda: threads)
+    calls = []
+    stagger = reform.stagger
+
+    def recorded(*args, **kwargs):
+        calls.append((args, kwargs))
+        return stagger(*args, **kwargs)
+
+    monkeypatch.setattr(reform, "stagger", recorded)
+    cases = list(recorded_plans())[::2]
+    for args, _ in cases:
+        monkeypatch.setattr(reform, "_kernels", kernels)
+        compiled = reform._plan(*args)
+        monkeypatch.setattr(reform, "_kernels", None)
+        assert_same_bits(compiled, reform._plan(*args))
+    assert len(calls) == 2 * len(cases)
+    delays = 0
+    for args, kwargs in calls[::2]:
+        monkeypatch.setattr(reform, "_kernels", kernels)
+        a = stagger(*args, **kwargs)
+        monkeypatch.setattr(reform, "_kernels", None)
+        b = stagger(*args, **kwargs)
+        assert a.tobytes() == b.tobytes()
+        delays += int((a > 0).sum())
+    assert delays > 100  # staggered robots: the delays are not all zero
