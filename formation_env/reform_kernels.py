@@ -1,22 +1,27 @@
 """Compiled loops of the re-formation planner (numba): :func:`formation_env.reform.stagger`,
-the choice among :func:`formation_env.reform.plan`'s candidates and the bisection's bounds
-(``reform._feasible``), the same bits as their numpy forms (``tests/test_reform.py`` replays
-the recorded plans through both).
+the choice among :func:`formation_env.reform.plan`'s candidates and the bisection's curve
+(``reform._curve``) and bounds (``reform._feasible``), the same bits as their numpy forms
+(``tests/test_reform.py`` replays the recorded plans through both).
 
 Nothing here is a formula: a robot's reference point and axle midpoint are
-:func:`formation_env.reform._point` (the ``ops.elementwise`` formula the numpy forms evaluate
-on arrays), the points between them are ``c0 + f (point - c0)`` for ``f`` in
-:data:`reform.SEGMENT`, distances are compared squared (``0 + dx^2 + dy^2``, the numpy forms'
-order) and the square root comes after the least (sqrt being rounded correctly and monotone),
-so the loops give the numpy forms' numbers in any order; the bounds are
-``formation.reference_rates`` and ``control.wheel_torques``.  What the loops add is work left
-undone: a candidate's least distance is computed only until it is known to be below the
-clearance where only that matters (the planner's choice is the clear candidate of least total
-duration, else the first that keeps ``min_clearance`` by its score, tried in those orders;
-stagger's delays, tried from the shortest; the most separated delay by branch and bound), and
-exactly where its value is used; a move's bounds are checked until one fails.  The heading
-bound is the one place that is not the numpy form's arithmetic: ``atan2`` of the cross and
-dot products, numpy's ``arctan2`` deciding within ``reform.HEADING_MARGIN`` of the bound.
+:func:`formation_env.reform._point` and the bisection's curve ``reform._axis_curve`` (the
+``ops.elementwise`` formulas the numpy forms evaluate on arrays), the points between them are
+``c0 + f (point - c0)`` for ``f`` in :data:`reform.SEGMENT`, distances are compared squared
+(``0 + dx^2 + dy^2``, the numpy forms' order) and the square root comes after the least (sqrt
+being rounded correctly and monotone), so the loops give the numpy forms' numbers in any order;
+the bounds are ``formation.reference_rates`` and ``control.wheel_torques``.  What the loops add
+is work left undone: a candidate's least distance is computed only until it is known to be
+below the clearance where only that matters (the planner's choice is the clear candidate of
+least total duration, else the first that keeps ``min_clearance`` by its score, tried in those
+orders, else the one of least score by branch and bound; stagger's delays, tried from the
+shortest; the most separated delay by branch and bound), and exactly where its value is used; a
+move's bounds are checked until one fails.  The distances look first at the pair and instant
+where the last least fell below its bound (so that the early exits come early), compute a
+robot's points at an instant only when a distance needs them, and skip a pair of robots at an
+instant where both stand still (after their moves, or in stagger before them) in states met
+before: the same points, whose distances the least holds already.  The heading bound is the one
+place that is not the numpy form's arithmetic: ``atan2`` of the cross and dot products, numpy's
+``arctan2`` deciding within ``reform.HEADING_MARGIN`` of the bound.
 Rows (environments, patterns, moves) are independent, so :func:`run` shares them over threads.
 The inputs must be finite (``reform`` checks, else plans with numpy).
 """
@@ -34,7 +39,7 @@ import numpy as np
 
 from formation_env import control, formation, kernels, ops, reform
 
-_point = reform._point
+_point, _axis_curve = reform._point, reform._axis_curve
 
 
 @numba.njit(nogil=True, inline="always")
@@ -61,100 +66,61 @@ def _below(least, bound):
 
 
 @numba.njit(nogil=True)
-def _least_gap(ax, ay, bx, by, bound, order):
-    """The least distance between points ``a[p]`` and ``b[p]`` (rows of one robot's
-    points) over every ``p`` (taken in ``order``), or, as soon as it is below ``bound``, a
-    number below it."""
-    least = np.inf
-    for p in order:
-        least, fell = _nearer(least, ax[p] - bx[p], ay[p] - by[p])
-        if fell and _below(least, bound):
-            return math.sqrt(least)
-    return math.sqrt(least)
-
-
-@numba.njit(nogil=True, inline="always")  # (as the loops it replaced: no call's reference counts)
-def _nearest_placed(x, y, held_x, held_y, chosen, bound, order):
-    """The least distance between a robot's points ``x, y`` and those of every robot placed
-    (``chosen >= 0``; rows of ``held_x, held_y``), or, as soon as it is below ``bound``, a
-    number below it."""
-    near = np.inf
-    for j in range(chosen.shape[0]):
-        if chosen[j] >= 0:
-            near = _nan_min(near, _least_gap(x, y, held_x[j], held_y[j], bound, order))
-            if not near >= bound:
-                break
-    return near
-
-
-@numba.njit(nogil=True)
-def _robot_points(r, i, begin, start, target, windows, move, base, turn, turning, d, t,
-                  segment, out_x, out_y):
-    """Robot ``i`` of row ``r`` starting ``begin`` seconds late: its segment points over the
-    grid ``t`` into ``out_x, out_y`` ``(len(segment) * G,)`` (stagger's layout).  Before its
-    start and after its end it stands still: the point of progress 0 or 1, computed once."""
-    G = t.shape[0]
-    m = move[r, i]
-    ends = np.full(8, np.nan)  # the points at progress 0 and 1, once computed
-    for g in range(G):
-        v = (t[g] - begin) / max(m, 1e-9)
-        v = v if v > 0.0 else 0.0  # np.clip(v, 0, 1)
-        v = v if v < 1.0 else 1.0
-        frac = v if m > 0.0 else 1.0
-        end = 0 if frac == 0.0 else (4 if frac == 1.0 else -1)
-        if end >= 0 and ends[end] == ends[end]:
-            px, py, cx, cy = ends[end], ends[end + 1], ends[end + 2], ends[end + 3]
-        else:
-            px, py, cx, cy = _point(
-                start[r, i, 0], start[r, i, 1], target[r, i, 0], target[r, i, 1],
-                windows[r, i, 0, 0], windows[r, i, 0, 1], windows[r, i, 1, 0],
-                windows[r, i, 1, 1], m, base[r, i, 0], base[r, i, 1], turn[r], turning, frac,
-                d)
-            if end >= 0:
-                ends[end], ends[end + 1], ends[end + 2], ends[end + 3] = px, py, cx, cy
-        ax, ay = px - cx, py - cy
-        for k in range(segment.shape[0]):
-            f = segment[k]
-            out_x[k * G + g] = cx + f * ax
-            out_y[k * G + g] = cy + f * ay
-
-
-@numba.njit(nogil=True)
 def _separation(c, e, start, target, windows, duration, total, base, turn, turning, d,
-               grid, segment, bound, cx, cy, ax, ay, order):
+                grid, segment, bound, order, cx, cy, ax, ay, visit, after, done, ends, seen,
+                witness):
     """The least distance of candidate ``c`` of row ``e`` (``reform._separation`` of its
     points over the grid, its instants taken in ``order``), or, as soon as it is below
-    ``bound``, a number below it."""
+    ``bound``, a number below it, and then the instant and pair where it fell below in
+    ``witness`` (looked at first where ``witness[0] >= 0``).  ``cx, cy, ax, ay, visit, after,
+    done (N,)``, ``ends (N, 4)`` and ``seen (N, N)`` are room for the loop: a robot's point is
+    computed when a pair needs it, once per instant (``visit``), and after its move
+    (``after``) once (``done``, ``ends``); a pair of robots both after their moves is looked at
+    once (``seen``: the same points, whose distances the least holds already)."""
     N = duration.shape[2]
     least = np.inf
-    done = np.zeros(N, np.bool_)  # robots whose point at the end of their move is in ends
-    ends = np.empty((N, 4))
-    for g in order:
+    done[:] = False
+    seen[:] = False
+    visit[:] = -2
+    for p in range(-1, order.shape[0]):
+        if p < 0 and witness[0] < 0:
+            continue
+        g = witness[0] if p < 0 else order[p]
         tg = grid[g] * total[c, e]
-        for i in range(N):
-            T = duration[c, e, i]
-            frac = tg / max(T, 1e-9) if T > 0.0 else 1.0
-            tau = frac if (frac < 1.0 or frac != frac) else 1.0  # np.minimum(frac, 1)
-            if tau == 1.0 and done[i]:  # after its move: where it ended
-                px, py, x, y = ends[i, 0], ends[i, 1], ends[i, 2], ends[i, 3]
-            else:
-                px, py, x, y = _point(
-                    start[e, i, 0], start[e, i, 1], target[e, i, 0], target[e, i, 1],
-                    windows[c, e, i, 0, 0], windows[c, e, i, 0, 1], windows[c, e, i, 1, 0],
-                    windows[c, e, i, 1, 1], T, base[e, i, 0], base[e, i, 1], turn[e],
-                    turning, tau, d)
-                if tau == 1.0:
-                    done[i] = True
-                    ends[i, 0], ends[i, 1], ends[i, 2], ends[i, 3] = px, py, x, y
-            cx[i], cy[i], ax[i], ay[i] = x, y, px - x, py - y
-        for k in range(segment.shape[0]):
-            f = segment[k]
-            for i in range(N):
-                xi, yi = cx[i] + f * ax[i], cy[i] + f * ay[i]
-                for j in range(i + 1, N):
-                    least, fell = _nearer(least, xi - (cx[j] + f * ax[j]),
-                                          yi - (cy[j] + f * ay[j]))
+        for i in range(N - 1 if p >= 0 else 1):
+            for j in range(i + 1, N if p >= 0 else i + 2):
+                a, b = (witness[1], witness[2]) if p < 0 else (i, j)
+                for w in range(2):  # their points at this instant, if not yet there
+                    h = a if w == 0 else b
+                    if visit[h] == p:
+                        continue
+                    visit[h] = p
+                    T = duration[c, e, h]
+                    frac = tg / max(T, 1e-9) if T > 0.0 else 1.0
+                    tau = frac if (frac < 1.0 or frac != frac) else 1.0  # np.minimum(frac, 1)
+                    after[h] = tau == 1.0
+                    if after[h] and done[h]:  # after its move: where it ended
+                        px, py, x, y = ends[h, 0], ends[h, 1], ends[h, 2], ends[h, 3]
+                    else:
+                        px, py, x, y = _point(
+                            start[e, h, 0], start[e, h, 1], target[e, h, 0], target[e, h, 1],
+                            windows[c, e, h, 0, 0], windows[c, e, h, 0, 1],
+                            windows[c, e, h, 1, 0], windows[c, e, h, 1, 1], T, base[e, h, 0],
+                            base[e, h, 1], turn[e], turning, tau, d)
+                        if after[h]:
+                            done[h] = True
+                            ends[h, 0], ends[h, 1], ends[h, 2], ends[h, 3] = px, py, x, y
+                    cx[h], cy[h], ax[h], ay[h] = x, y, px - x, py - y
+                if after[a] and after[b]:
+                    if seen[a, b]:
+                        continue
+                    seen[a, b] = True
+                for k in range(segment.shape[0]):
+                    f = segment[k]
+                    least, fell = _nearer(least, (cx[a] + f * ax[a]) - (cx[b] + f * ax[b]),
+                                          (cy[a] + f * ay[a]) - (cy[b] + f * ay[b]))
                     if fell and _below(least, bound):
+                        witness[0], witness[1], witness[2] = g, a, b
                         return math.sqrt(least)
     return math.sqrt(least)
 
@@ -209,18 +175,18 @@ def _make(digest):
         assert digest  # the sources' digest: in the closure, so in numba's cache key
         R, n = move.shape
         K, S = delays.shape[0], segment.shape[0]
-        P = S * samples
         t = np.empty(samples)
         cand = np.empty(K)
-        first_x, first_y = np.empty((n, P)), np.empty((n, P))
-        held_x, held_y = np.empty((n, P)), np.empty((n, P))
-        mine_x, mine_y = np.empty((K, P)), np.empty((K, P))
+        # each robot's segment points at each delay and grid instant, computed when first
+        # visited: those after an early exit are not (the loops are written out here: a call
+        # per instant would cost its arrays' reference counts)
+        pts_x, pts_y = np.empty((n, K, samples, S)), np.empty((n, K, samples, S))
+        # -1: not yet computed, 0 or 1: standing still at progress 0 or 1, 2: moving
+        state = np.empty((n, K, samples), np.int8)
+        ends = np.empty((n, 2, 4))  # each robot's points at progress 0 and 1, once computed
+        known = np.empty((n, 2), np.bool_)
         low = np.empty(K)
         chosen = np.empty(n, np.int64)
-        porder = np.empty(P, np.int64)  # the grid instants in order, each with its segment
-        for q in range(samples):
-            for k in range(S):
-                porder[q * S + k] = k * samples + order[q]
         for r in rows:
             if n < 2:
                 continue
@@ -236,11 +202,9 @@ def _make(digest):
             for g in range(samples):
                 t[g] = g * step
             t[samples - 1] = stop
+            state[:] = -1
+            known[:] = False
             for i in range(n):
-                _robot_points(r, i, cand[0], start, target, windows, move, base, turn, turning,
-                             d, t, segment, first_x[i], first_y[i])
-                held_x[i, :] = first_x[i, :]
-                held_y[i, :] = first_y[i, :]
                 chosen[i] = 0 if move[r, i] <= 0.0 else -1
             rank = np.argsort(-move[r], kind="mergesort")  # stable: the longest move first
             for q in range(n):
@@ -253,38 +217,104 @@ def _make(digest):
                 if not some:
                     chosen[i] = 0
                     continue
-                # at no delay, against every robot placed (at its delay)
-                near = _nearest_placed(first_x[i], first_y[i], held_x, held_y, chosen,
-                                       clearance, porder)
-                if near >= clearance:
-                    chosen[i] = 0
-                    continue
-                low[0] = near  # each delay's least distance, or a number above it
-                mine_x[0, :] = first_x[i, :]
-                mine_y[0, :] = first_y[i, :]
-                pick = -1
-                for k in range(1, K):  # the least delay that keeps clear
-                    _robot_points(r, i, cand[k], start, target, windows, move, base, turn,
-                                  turning, d, t, segment, mine_x[k], mine_y[k])
-                    near = _nearest_placed(mine_x[k], mine_y[k], held_x, held_y, chosen,
-                                           clearance, porder)
-                    low[k] = near
-                    if near >= clearance:
-                        pick = k
-                        break
-                if pick < 0:  # none: the delay that keeps farthest (np.argmax: the first)
-                    most = -np.inf
-                    for k in range(K - 1, -1, -1):  # each before the last best: ties win
-                        if low[k] < most:  # its least is below already
+                # the delays tried: from no delay up, until one keeps clear; if none does, the
+                # one that keeps farthest (np.argmax: the first of equal ones), by branch and
+                # bound: first the delay whose least fell below the clearance at the largest
+                # distance (likely far apart: a high bound for the others), then the others
+                # from the last
+                pick, k, climbing, most, opening, opened = -1, 0, True, -np.inf, -1, False
+                wj, wg = -1, 0  # where the last least fell below its bound
+                while k >= 0:
+                    if not climbing and (low[k] < most or (k == opening and opened)):
+                        k -= 1  # its least is below already, or known
+                        continue
+                    bound = clearance if climbing else most
+                    # the least distance between robot i at delay k and every robot placed
+                    # (at its delay), or, as soon as it is below bound, a number below it
+                    near = np.inf
+                    for jj in range(-1, n):  # the last robot and instant found below first
+                        j = wj if jj < 0 else jj
+                        if j < 0 or (jj >= 0 and j == wj):
                             continue
-                        near = _nearest_placed(mine_x[k], mine_y[k], held_x, held_y,
-                                               chosen, most, porder)
-                        if near >= most:  # computed to the end: exact
+                        c = chosen[j]
+                        if c < 0:
+                            continue
+                        least = np.inf
+                        seen = 0  # the pairs of still states met (bits): the same points
+                        for p in range(-1, order.shape[0]):  # the instants, coarse to fine
+                            if p < 0 and j != wj:
+                                continue
+                            g = wg if p < 0 else order[p]
+                            for w in range(2):  # robot i's points there, robot j's
+                                h, kh = (i, k) if w == 0 else (j, c)
+                                if state[h, kh, g] >= 0:
+                                    continue
+                                m = move[r, h]
+                                v = (t[g] - cand[kh]) / max(m, 1e-9)
+                                v = v if v > 0.0 else 0.0  # np.clip(v, 0, 1)
+                                v = v if v < 1.0 else 1.0
+                                frac = v if m > 0.0 else 1.0
+                                end = 0 if frac == 0.0 else (1 if frac == 1.0 else -1)
+                                if end >= 0 and known[h, end]:  # standing still
+                                    px, py = ends[h, end, 0], ends[h, end, 1]
+                                    cx, cy = ends[h, end, 2], ends[h, end, 3]
+                                else:
+                                    px, py, cx, cy = _point(
+                                        start[r, h, 0], start[r, h, 1], target[r, h, 0],
+                                        target[r, h, 1], windows[r, h, 0, 0],
+                                        windows[r, h, 0, 1], windows[r, h, 1, 0],
+                                        windows[r, h, 1, 1], m, base[r, h, 0], base[r, h, 1],
+                                        turn[r], turning, frac, d)
+                                    if end >= 0:
+                                        known[h, end] = True
+                                        ends[h, end, 0], ends[h, end, 1] = px, py
+                                        ends[h, end, 2], ends[h, end, 3] = cx, cy
+                                ax, ay = px - cx, py - cy
+                                for s in range(S):
+                                    f = segment[s]
+                                    pts_x[h, kh, g, s] = cx + f * ax
+                                    pts_y[h, kh, g, s] = cy + f * ay
+                                state[h, kh, g] = end if end >= 0 else 2
+                            si, sj = state[i, k, g], state[j, c, g]
+                            if si < 2 and sj < 2:  # both still: seen, their distances are
+                                bit = 1 << (2 * si + sj)  # the least already (or NaN, gone)
+                                if seen & bit:
+                                    continue
+                                seen |= bit
+                            below = False
+                            for s in range(S):
+                                least, fell = _nearer(least, pts_x[i, k, g, s] - pts_x[j, c, g, s],
+                                                      pts_y[i, k, g, s] - pts_y[j, c, g, s])
+                                if fell and _below(least, bound):
+                                    below = True
+                                    break
+                            if below:
+                                wj, wg = j, g
+                                break
+                        near = _nan_min(near, math.sqrt(least))
+                        if not near >= bound:
+                            break
+                    if climbing:
+                        low[k] = near  # each delay's least distance, or a number above it
+                        if near >= clearance:
+                            pick = k
+                            break
+                        k += 1
+                        if k == K:
+                            climbing, opening = False, K - 1
+                            for h in range(K - 2, -1, -1):
+                                if low[h] > low[opening]:
+                                    opening = h
+                            k = opening
+                    else:
+                        # computed to the end: exact (equal ones: the first delay)
+                        if near > most or (near == most and k < pick):
                             most, pick = near, k
+                        if k == opening and not opened:
+                            opened, k = True, K - 1
+                        else:
+                            k -= 1
                 chosen[i] = pick
-                if pick > 0:
-                    held_x[i, :] = mine_x[pick, :]
-                    held_y[i, :] = mine_y[pick, :]
             for i in range(n):
                 delay[r, i] = cand[chosen[i]]
 
@@ -294,17 +324,21 @@ def _make(digest):
         """For each row ``e`` of ``rows``, ``reform._best`` of the candidates' separations into
         ``best[e]`` and the chosen one's separation into ``sep[best[e], e]``: the clear
         candidate (``>= clearance[e]``) of least total duration (the first of equal ones),
-        else the first of those that keep ``min_clearance[e]`` by their score ``1e4 + total``;
-        separations are computed only as far as that needs.  Where neither exists (or the
-        totals are too long for those scores to order the tiers), ``best[e] = -1`` and every
-        candidate's separation is in ``sep[:, e]``."""
+        else the first of those that keep ``min_clearance[e]`` by their score ``1e4 + total``,
+        else the first of least score ``1e6 - 1e3 separation + total / 1e3``; separations are
+        computed only as far as that needs.  Where the totals are too long for those scores
+        to order the tiers (or a separation is NaN), ``best[e] = -1`` and every candidate's
+        separation is in ``sep[:, e]``."""
         assert digest
         C, E, N = duration.shape
         cx, cy, ax, ay = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+        visit, after, done = np.empty(N, np.int64), np.empty(N, np.bool_), np.empty(N, np.bool_)
+        ends, seen, witness = np.empty((N, 4)), np.empty((N, N), np.bool_), np.empty(3, np.int64)
         low = np.empty(C)  # each candidate's separation, or a number above it below clearance
         near_score = np.empty(C)
         for e in rows:
             best[e] = -1
+            witness[0] = -1
             longest = total[0, e]
             for c in range(C):
                 longest = max(longest, total[c, e])
@@ -314,8 +348,9 @@ def _make(digest):
             if longest < 1e4 and 1e4 + longest < 1e6 - 1e3 * min_clearance[e]:
                 for c in np.argsort(total[:, e], kind="mergesort"):
                     low[c] = _separation(c, e, start, target, windows, duration, total, base,
-                                         turn, turning, d, grid, segment, clearance[e], cx, cy,
-                                         ax, ay, order)
+                                         turn, turning, d, grid, segment, clearance[e], order, cx,
+                                         cy, ax, ay, visit, after, done, ends, seen,
+                                         witness)
                     if low[c] >= clearance[e]:
                         best[e], sep[c, e] = c, low[c]
                         break
@@ -325,19 +360,67 @@ def _make(digest):
                     if low[c] < min_clearance[e]:  # below it already
                         continue
                     s = _separation(c, e, start, target, windows, duration, total, base,
-                                    turn, turning, d, grid, segment, min_clearance[e], cx, cy,
-                                    ax, ay, order)
+                                    turn, turning, d, grid, segment, min_clearance[e], order, cx,
+                                    cy, ax, ay, visit, after, done, ends, seen, witness)
                     if s >= min_clearance[e]:
                         best[e], sep[c, e] = c, s
                         break
+                    low[c] = s  # (a number above its separation: below low[c])
                 if best[e] >= 0:
+                    continue
+                # none keeps min_clearance: the least score 1e6 - 1e3 separation + total / 1e3
+                # (np.argmin: the first of equal ones), by branch and bound from the largest
+                # bound on the separation.  A candidate whose separation is below that of equal
+                # score to the least so far, less 1e-6 m (1e-3 in the score, against rounding
+                # errors of some 1e-10), scores above it: its separation is left undone.
+                most, least_score, pick, nan = -np.inf, np.inf, -1, False
+                for c in np.argsort(-low, kind="mergesort"):
+                    if pick >= 0:
+                        most = (1e6 + total[c, e] * 1e-3 - least_score) * 1e-3 - 1e-6
+                        if low[c] < most:
+                            continue
+                    s = _separation(c, e, start, target, windows, duration, total, base,
+                                    turn, turning, d, grid, segment, most, order, cx, cy, ax,
+                                    ay, visit, after, done, ends, seen, witness)
+                    if s != s:
+                        nan = True
+                        break
+                    if s >= most:  # computed to the end: exact
+                        score = 1e6 - s * 1e3 + total[c, e] * 1e-3
+                        if score < least_score or (score == least_score and c < pick):
+                            least_score, pick, sep[c, e] = score, c, s
+                if not nan:
+                    best[e] = pick
                     continue
             for c in range(C):
                 sep[c, e] = _separation(c, e, start, target, windows, duration, total, base,
-                                        turn, turning, d, grid, segment, -np.inf, cx, cy, ax,
-                                        ay, order)
+                                        turn, turning, d, grid, segment, -np.inf, order, cx, cy, ax,
+                                        ay, visit, after, done, ends, seen, witness)
 
-    return stagger, choose, bounds_held
+    @numba.njit(cache=True, nogil=True)
+    def curve(rows, start, target, windows, base, turn, turning, grid, rigid, g1, g2, g3):
+        """``reform._curve`` of the moves ``rows`` over ``grid`` (``start, target, base
+        (U, 2)``, ``windows (U, 4)`` = ``[axis, (begin, end)]``, ``turn (U,)``): the frame's
+        velocity ``rigid`` and the rates ``g1, g2, g3`` into ``(G, U, 1, 2)``
+        (:func:`reform._axis_curve` per axis)."""
+        assert digest
+        for u in rows:
+            for g in range(grid.shape[0]):
+                cx, rx1, rx2, rx3 = _axis_curve(start[u, 0], target[u, 0], windows[u, 0],
+                                                windows[u, 1], grid[g])
+                cy, ry1, ry2, ry3 = _axis_curve(start[u, 1], target[u, 1], windows[u, 2],
+                                                windows[u, 3], grid[g])
+                if turning:
+                    rigid[g, u, 0, 0] = base[u, 0] - turn[u] * cy
+                    rigid[g, u, 0, 1] = base[u, 1] + turn[u] * cx
+                else:
+                    rigid[g, u, 0, 0] = base[u, 0] + 0.0 * cx
+                    rigid[g, u, 0, 1] = base[u, 1] + 0.0 * cy
+                g1[g, u, 0, 0], g1[g, u, 0, 1] = rx1, ry1
+                g2[g, u, 0, 0], g2[g, u, 0, 1] = rx2, ry2
+                g3[g, u, 0, 0], g3[g, u, 0, 1] = rx3, ry3
+
+    return stagger, choose, bounds_held, curve
 
 
 # numba's cache of a function sees changes to its own file only: the loops are closures over a
@@ -345,7 +428,7 @@ def _make(digest):
 _SOURCES = int.from_bytes(hashlib.sha256(b"".join(
     Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7],
     "little")
-_stagger, _choose, _bounds_held = _make(_SOURCES)
+_stagger, _choose, _bounds_held, _curve = _make(_SOURCES)
 _pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the rows
 
 
