@@ -38,7 +38,7 @@ fi
 [ "$PHASE" = setup ] && exit 0
 # the project last (its editable install writes into the checkout; see .ci/rllib.sh)
 echo "+ pip install -e ."
-"${PIP[@]}" -e .
+flock . "${PIP[@]}" -e .  # (the checkout locked: .ci/run runs the clients side by side)
 echo "+ $PY -m pytest tests/test_benchmarl.py tests/test_torchrl.py tests/test_tianshou.py -q"
 timeout 900 "$PY" -m pytest tests/test_benchmarl.py tests/test_torchrl.py tests/test_tianshou.py -q \
     -p no:cacheprovider

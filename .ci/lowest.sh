@@ -44,7 +44,7 @@ fi
 # the project last (its editable install writes into the checkout; see .ci/rllib.sh), without
 # its dependencies: the floors above are what it runs on
 echo "+ pip install --no-deps -e ."
-"${PIP[@]}" --no-deps -e .
+flock . "${PIP[@]}" --no-deps -e .  # (locked: see .ci/benchmarl.sh)
 echo "+ FORMATION_ENV_BACKEND=numpy $PY -m pytest tests/test_env.py tests/test_scenario.py tests/test_agilerl.py -q"
 FORMATION_ENV_BACKEND=numpy timeout 900 "$PY" -m pytest tests/test_env.py tests/test_scenario.py \
     tests/test_agilerl.py -q -p no:cacheprovider

@@ -34,7 +34,7 @@ fi
 # the project last: its editable install writes formation_env.egg-info into the checkout, which
 # the main venv's install (running meanwhile under .ci/run) writes too
 echo "+ pip install -e ."
-"$PY" -m pip install -q --disable-pip-version-check -e .
+flock . "$PY" -m pip install -q --disable-pip-version-check -e .  # (locked: see .ci/benchmarl.sh)
 "$PY" - <<'PY'
 import gymnasium
 assert gymnasium.__version__ == "1.2.2", gymnasium.__version__  # RLlib's pin, kept
