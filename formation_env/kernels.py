@@ -13,7 +13,11 @@ ends and autoresets between them.
 The environments run in parallel over the cores (numba ``prange``) when the batch is large
 enough (:data:`PARALLEL_MIN_ROBOTS`); each environment's numbers are computed by one thread
 in a fixed order, so they are the same bits for every thread count (``numba.set_num_threads``;
-a forked process steps serially).  ``tests/test_kernels.py`` checks the equality with the
+a forked process steps serially).  Each driver has a serial and a parallel kernel, and both
+call one compiled function per chunk of environments (:func:`_step_envs`, ``_advance_chunk``,
+:func:`_evaluate_chunk`): the same machine code, compiled once, and a parallel region with
+nothing in it but the ``prange`` (numba makes an array expression or ``np.zeros`` in a
+parallel kernel a region of its own).  ``tests/test_kernels.py`` checks the equality with the
 numpy backend on every scenario feature.
 
 Caching: numba's cache of a function is invalidated by changes to its own file only, not to the
