@@ -967,10 +967,12 @@ class Simulation:
 
         Returns ``(obs, m, rewards, terminated, truncated, end, info, events, final, ended)``:
         the observations (of the next episode for the ended environments), the measurements of
-        :data:`STEP_MEASUREMENTS` and the rewards of the step; ``end (B, N, 5)`` the state at the step's end; ``info (4, B)``
-        int64 rows ``current_zone``, ``active_zone``, ``leader`` and ``steps`` at the step's
-        end; the switch events; ``final (E, N, obs_dim)`` the last observations of the
-        ``ended`` environments (an index array ``(E,)``), in that order."""
+        :data:`STEP_MEASUREMENTS` and the rewards of the step; ``end (B, N, 5)`` the state at
+        the step's end; ``info (4, B)`` int64 rows ``current_zone``, ``active_zone``,
+        ``leader`` and ``steps`` at the step's end; the switch events; ``final (E, N,
+        obs_dim)`` the last observations of the ``ended`` environments (an index array
+        ``(E,)``), in that order.  The simulation's arrays (``state``, ``time``,
+        ``current_zone``, ...) are updated in place."""
         if not self.fused:
             raise ValueError("transition: needs Simulation.fused; use step, evaluate and reset")
         addresses, next_double, compiled = self._compiled_draws()

@@ -100,7 +100,7 @@ def libm_outputs(recorded, out):
     if not arctan2_is_libm():
         raise SystemExit("--libm: numpy's arctan2 is not libm's here; record elsewhere")
     old, groups = old_planner(), collections.defaultdict(lambda: collections.defaultdict(list))
-    for args, want in recorded_plans(recorded, libm=False):
+    for args, _ in recorded_plans(recorded, libm=False):
         for name, o in zip(reform.Plan._fields, old(*args)):
             groups[args[0].shape[1]][name].extend(np.asarray(o))
     np.savez_compressed(out, **{f"n{N}_{k}": np.array(v) for N, g in groups.items()
