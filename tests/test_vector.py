@@ -299,3 +299,30 @@ def test_vec_env_pickles_and_continues_identically():
     for _ in range(5):
         a, b = venv.step(actions), copy.step(actions)
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_a_steps_outputs_are_not_changed_by_the_next_steps(backend):
+    """The step updates the simulation's arrays in place (the fused kernel writes state, time
+    and zones into them): what a step returned, observations, rewards, ends and every info
+    array, final observations included, must stay as it was through the steps after it,
+    autoresets included."""
+    if backend == "numba":
+        pytest.importorskip("numba")
+    B = 1024  # the parallel kernel (B x N >= kernels.PARALLEL_MIN_ROBOTS)
+    env = BatchedFormationEnv("paper", num_envs=B, max_cycles=6, backend=backend)
+    assert env._fused == (backend == "numba")  # the one-pass kernel, and the numpy path
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    kept, finals = [], 0
+    for _ in range(8):  # past max_cycles: every env ends and restarts
+        obs, rewards, terminated, truncated, infos = env.step(rng.uniform(-1, 1, (B, 3, 2)))
+        arrays = [obs, rewards, terminated, truncated] + [
+            v for v in infos.values() if isinstance(v, np.ndarray) and v.dtype != object]
+        ended = [f for f in infos["final_obs"] if f is not None]
+        finals += len(ended)
+        kept.append((arrays + ended, [a.copy() for a in arrays + ended]))
+    assert finals >= B  # every env ended once at least
+    for arrays, copies in kept:
+        for a, c in zip(arrays, copies, strict=True):
+            assert a.tobytes() == c.tobytes()
