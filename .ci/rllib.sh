@@ -33,12 +33,15 @@ fi
 [ "$PHASE" = setup ] && exit 0
 # the project last: its editable install writes formation_env.egg-info into the checkout, which
 # the main venv's install (running meanwhile under .ci/run) writes too
+gymnasium_version() { "$PY" -c 'import gymnasium; print(gymnasium.__version__)'; }
+pinned=$(gymnasium_version)
 echo "+ pip install -e ."
 flock . "$PY" -m pip install -q --disable-pip-version-check -e .  # (locked: see .ci/benchmarl.sh)
-"$PY" - <<'PY'
-import gymnasium
-assert gymnasium.__version__ == "1.2.2", gymnasium.__version__  # RLlib's pin, kept
-PY
+# installed after Ray, the project must not move Ray's gymnasium pin
+if [ "$(gymnasium_version)" != "$pinned" ]; then
+    echo "rllib CI: installing -e . moved gymnasium off Ray's $pinned" >&2
+    exit 1
+fi
 echo "+ $PY -m pytest tests/test_rllib.py tests/test_env.py -q"
 # a private Ray per test (address="local"), every Ray call bounded by the tests' own timeouts;
 # the outer timeout is a last resort so that CI can never hang here

@@ -511,8 +511,7 @@ def _make_step(parallel, formulas):
         the caller reads per switch and per ended environment is listed here, in one serial
         pass after the parallel one, so that Python does not search the batch for it.  The
         environments' work is :func:`_step_envs`, called per chunk: the serial and the parallel
-        kernel run the same compiled code, compiled once (the parallel kernel's own compile
-        fell from 39 s to 10 s here)."""
+        kernel run the same compiled code, compiled once."""
         B, N = state.shape[0], state.shape[1]
         memo = heading.reshape(3, B * N)
         torque = np.empty((B, N, 2))
