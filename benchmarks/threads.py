@@ -1,15 +1,17 @@
 """Batched step at B = 1024 (paper, N = 3) on 1 and 2 numba threads in one steady loop, beside
 the machine's own ceiling.
 
-``python -m benchmarks.threads`` prints the median agent-steps/s of 5 runs of 0.6 s per thread
-count and their ratio, then the same for a peer measured in the same run: a parallel region of
-pure arithmetic, one per call like the step's, sized to take as long as one step on one
-thread, with ~60 us of Python between calls as between steps.  The peer shares nothing
-between its threads, so its ratio is what this machine gives two threads now, in one region
-per call: the ceiling for the step's (a shared VM's second core is often worth less than a
-whole one).  Last, what an empty region costs on 2 threads with that Python between calls:
-whether a thread has to be woken at every call.  Run it under ``OMP_WAIT_POLICY=passive`` or
-``NUMBA_THREADING_LAYER=workqueue`` to compare numba's ways of waiting (README, Limits).
+``python -m benchmarks.threads`` prints the median agent-steps/s of 9 runs of 0.3 s per thread
+count, taken in turns (1, 2, 1, 2, ...), and the median of the 9 rounds' ratios: the two runs of
+a round follow each other, so the machine's load drifts less between them.  Then the same for a
+peer measured in the same run: a parallel region of pure arithmetic, one per call like the
+step's, sized to take as long as one step on one thread, with ~60 us of Python between calls as
+between steps.  The peer shares nothing between its threads, so its ratio is what this machine
+gives two threads now, in one region per call: the ceiling for the step's (a shared VM's second
+core is often worth less than a whole one).  Last, what an empty region costs on 2 threads with
+that Python between calls: whether a thread has to be woken at every call.  Run it under
+``OMP_WAIT_POLICY=passive`` or ``NUMBA_THREADING_LAYER=workqueue`` to compare numba's ways of
+waiting (README, Limits).
 """
 
 import time
@@ -19,7 +21,7 @@ import numpy as np
 
 import formation_env
 
-B, RUNS, SECONDS, GAP = 1024, 5, 0.6, 60e-6
+B, RUNS, SECONDS, GAP = 1024, 9, 0.3, 60e-6
 
 
 @numba.njit(parallel=True, nogil=True)
@@ -32,32 +34,39 @@ def _arithmetic(out, work):
         out[c] = total * 1e-300
 
 
-def _rate(call, threads):
-    """Median calls/s of ``RUNS`` runs of ``SECONDS`` on ``threads`` threads, after a warm-up."""
-    numba.set_num_threads(threads)
-    for _ in range(50):  # compile, start the threads
-        call()
-    runs = []
-    for _ in range(RUNS):
-        start, calls = time.perf_counter(), 0
-        while time.perf_counter() - start < SECONDS:
+def _rates(call, counts=(1, 2)):
+    """``({threads: median calls/s}, median ratio)`` of ``RUNS`` rounds, each a run of
+    ``SECONDS`` per thread count in turn, after a warm-up; the ratio is the last count's over
+    the first's in each round (a round's runs follow each other: the machine's load drifts
+    less between them than between two blocks of runs)."""
+    for threads in counts:
+        numba.set_num_threads(threads)
+        for _ in range(50):  # compile, start the threads
             call()
-            calls += 1
-        runs.append(calls / (time.perf_counter() - start))
-    return float(np.median(runs))
+    runs = {t: [] for t in counts}
+    for _ in range(RUNS):
+        for threads in counts:
+            numba.set_num_threads(threads)
+            call()
+            start, calls = time.perf_counter(), 0
+            while time.perf_counter() - start < SECONDS:
+                call()
+                calls += 1
+            runs[threads].append(calls / (time.perf_counter() - start))
+    ratios = np.array(runs[counts[-1]]) / np.array(runs[counts[0]])
+    return {t: float(np.median(r)) for t, r in runs.items()}, float(np.median(ratios))
 
 
 def main():
     venv = formation_env.BatchedFormationEnv("paper", num_envs=B)
     venv.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, (B, venv.num_robots, 2)).astype(np.float32)
-    steps = {t: _rate(lambda: venv.step(actions), t) for t in (1, 2)}
+    steps, ratio = _rates(lambda: venv.step(actions))
     for t in (1, 2):
         print(f"{t} thread(s): {steps[t] * B * venv.num_robots / 1e6:.2f} M agent-steps/s")
-    ratio = steps[2] / steps[1]
     print(f"2 threads / 1 thread: {ratio:.2f}")
 
-    out = np.zeros(4 * numba.config.NUMBA_NUM_THREADS)
+    out = np.zeros(numba.config.NUMBA_NUM_THREADS)  # one chunk per thread, as the step's
     numba.set_num_threads(1)
     _arithmetic(out, 1)
     start = time.perf_counter()
@@ -71,14 +80,13 @@ def main():
         while time.perf_counter() < until:  # the Python between two steps
             pass
 
-    calls = {t: _rate(peer, t) for t in (1, 2)}
-    ceiling = calls[2] / calls[1]
+    calls, ceiling = _rates(peer)
     print(f"peer (arithmetic, {1e6 / calls[1]:.0f} us a call on 1 thread): 2 threads / 1 thread: "
           f"{ceiling:.2f}")
     print(f"step's ratio / peer's: {ratio / ceiling:.2f}")
     work = 0  # the peer with nothing to compute: what starting a region costs
 
-    empty = _rate(peer, 2)
+    empty = _rates(peer, (2,))[0][2]
     print(f"an empty region on 2 threads, the same Python between calls: "
           f"{1e6 / empty - GAP * 1e6:.1f} us a call")
 

@@ -105,17 +105,24 @@ def agent_action(value, agent: str) -> np.ndarray:
     return clip_unit(arr.astype(np.float64))
 
 
-def batch_actions(actions, num_envs: int, num_robots: int, name: str = "actions") -> np.ndarray:
-    """``(B, N, 2)`` or slot rows ``(B * N, 2)`` -> a ``(B, N, 2)`` float64 copy, unclipped."""
-    shape, slots = (num_envs, num_robots, spec.ACTION_SIZE), (num_envs * num_robots,
-                                                              spec.ACTION_SIZE)
+def batch_actions(actions, num_envs: int, num_robots: int, name: str = "actions",
+                  finite: bool = True) -> np.ndarray:
+    """``(B, N, 2)`` or slot rows ``(B * N, 2)`` -> a ``(B, N, 2)`` float64 copy, unclipped.
+    ``finite=False`` leaves :func:`finite_batch` to the caller (the compiled step tests it)."""
+    shape = (num_envs, num_robots, spec.ACTION_SIZE)
     arr = numbers(actions, name, f"numbers of shape {shape}")
     if arr.shape != shape:
+        slots = (num_envs * num_robots, spec.ACTION_SIZE)
         if arr.shape != slots:
             raise ValueError(f"{name}: expected shape {shape} (envs, robots, (right, left)) or "
                              f"{slots} (slots b * N + i), got shape {arr.shape}")
         arr = arr.reshape(shape)
     arr = arr.astype(np.float64)  # a copy
+    return finite_batch(arr, name) if finite else arr
+
+
+def finite_batch(arr: np.ndarray, name: str = "actions") -> np.ndarray:
+    """``arr (B, N, 2)`` if its numbers are finite, else ValueError naming the first robot."""
     if not np.isfinite(arr).all():
         b, i = np.argwhere(~np.isfinite(arr).all(-1))[0]
         raise ValueError(f"{name}[{b}, {i}] (env {b}, robot_{i}): expected finite numbers, "

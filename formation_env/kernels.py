@@ -27,6 +27,7 @@ modules' sources (:data:`FORMULAS`), which is part of numba's cache key.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import math
 import os
@@ -34,6 +35,8 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.extending import intrinsic
 
 from formation_env import control, formation, measures, ops, robot, spec, zones
 
@@ -92,6 +95,18 @@ def _zone_of(cx, cy, bounds):
         if zones.contains(cx, cy, bounds[0, z], bounds[1, z], bounds[2, z], bounds[3, z]):
             return z
     return -1
+
+
+@intrinsic
+def _next_double(typingctx, function, state):
+    """``function(state)`` for the addresses (integers) of a bit generator's C ``double
+    next_double(void *state)`` and of its state: numba types a ctypes function argument in
+    Python (~2 us a call), an integer in C."""
+    def codegen(context, builder, signature, args):
+        pointer = ir.IntType(8).as_pointer()
+        call = builder.inttoptr(args[0], ir.FunctionType(ir.DoubleType(), [pointer]).as_pointer())
+        return builder.call(call, [builder.inttoptr(args[1], pointer)])
+    return numba.types.float64(function, state), codegen
 
 
 @_inner  # a call: in a parallel kernel an array expression is a parallel region of its own
@@ -447,7 +462,7 @@ def _step_envs(first, stop, action, weight_array, advance_inputs, advance_consta
     obs, collision, path_complete = evaluate_outputs[0], evaluate_outputs[5], evaluate_outputs[11]
     steps = advance_inputs[4]
     terminated, truncated, info, max_cycles, terminate_on_collision = ends
-    start, final, rng_states, next_double, drawn, draws = restart
+    start, final, rng_states, next_double, drawn = restart
     N = state.shape[1]
     weights = _weights(weight_array)
     for b in range(first, stop):
@@ -476,8 +491,8 @@ def _step_envs(first, stop, action, weight_array, advance_inputs, advance_consta
             _restart(b, start, state, new_time, steps, switch_time, leader, slots, active_zone,
                      current, offset_start, offset_target, prior_leader, prior_slots, obs, final)
             if rng_states[b]:  # the next episode's draws, as uniforms() makes them
-                for k in range(draws):
-                    drawn[b, k] = next_double(rng_states[b])
+                for k in range(drawn.shape[1]):
+                    drawn[b, k] = _next_double(next_double, rng_states[b])
 
 
 def _make_step(parallel, formulas):
@@ -489,7 +504,7 @@ def _make_step(parallel, formulas):
              observation_high, obs_size, body_gap, reach, path_end, weight_array,
              terminate_on_collision, max_cycles, start_state, start_obs, start_slots,
              start_offset_start, start_offset_target, start_prior_slots, start_ints,
-             next_double, rng_states, draws, chunks):
+             next_double, rng_states, drawn, chunks):
         """:meth:`Simulation.transition`: for each environment in one pass, the actions clipped
         into [-1, 1] (in place) and scaled to torques, :func:`advance`, a zone switch
         (:func:`_exchange_switch`), :func:`evaluate`, the episode end
@@ -499,15 +514,17 @@ def _make_step(parallel, formulas):
         ``prior_leader``, ``prior_slots`` in place (restarted where an episode ended: the
         arrays Python would otherwise box anew each step); returns ``ready`` (False, and nothing
         changed, if ``frame_table`` has no row for a step some environment reaches: the caller
-        extends it and calls again), the step's end state, ``info (4, B)`` int64 rows
+        extends it and calls again; the same if an action is not finite: the caller raises),
+        the step's end state, ``info (4, B)`` int64 rows
         (``current_zone``, ``active_zone``, ``leader``, ``steps`` at the step's end), the
         switches ``(S, 6)`` (environment, step, zone left, zone entered, old and new leader),
         the ended environments ``(E,)`` in order, the observations (restarted), rewards,
         ``terminated``, ``truncated``, the ended environments' last observations ``(E, N,
-        obs_size)`` in that order, their next episode's ``draws`` uniforms from the generators
-        whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in :func:`uniforms`)
-        ``drawn`` (rows of the others undefined), and the measurements the infos carry
-        (``sim.STEP_MEASUREMENTS``; returning an array costs Python a box per step).  What
+        obs_size)`` in that order, and the measurements the infos carry
+        (``sim.STEP_MEASUREMENTS``; returning an array costs Python a box per step).  The
+        ended environments' next episode's uniforms (``drawn.shape[1]`` each) from the
+        generators whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in
+        :func:`uniforms`) go to their rows of ``drawn`` (the others' rows are left).  What
         the caller reads per switch and per ended environment is listed here, in one serial
         pass after the parallel one, so that Python does not search the batch for it.  The
         environments' work is :func:`_step_envs`, called per chunk: the serial and the parallel
@@ -526,7 +543,6 @@ def _make_step(parallel, formulas):
         terminated, truncated = np.empty(B, np.bool_), np.empty(B, np.bool_)
         info = np.empty((4, B), np.int64)
         left_zone, old_leader = np.empty(B, np.int64), np.empty(B, np.int64)
-        drawn = np.empty((B, draws))
         low = _negative(observation_high)
         no_rates = np.empty((1, 1, 2))  # (not read: no rates)
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
@@ -535,10 +551,13 @@ def _make_step(parallel, formulas):
         ready = True
         for b in range(B):
             ready &= steps[b] + 1 < frame_table.shape[0]
+        for b in range(B):  # checks.batch_actions' finite test, before anything changes
+            for i in range(N):
+                ready &= math.isfinite(action[b, i, 0]) & math.isfinite(action[b, i, 1])
         if not ready:
             return (False, end_state, info,
                     np.empty((0, 6), np.int64), np.empty(0, np.int64), obs, rewards, terminated,
-                    truncated, np.empty((0, N, obs_size), np.float32), drawn, min_separation,
+                    truncated, np.empty((0, N, obs_size), np.float32), min_separation,
                     collision, tracking, formation_error, task_led)
         for chunk in numba.prange(count):  # chunks of environments, each in the order of step
             # the tuples built in the chunk: a parallel region takes arrays, not tuples of them
@@ -561,7 +580,7 @@ def _make_step(parallel, formulas):
             ends = (terminated, truncated, info, max_cycles, terminate_on_collision)
             start = (start_state, start_obs, start_slots, start_offset_start,
                      start_offset_target, start_prior_slots, start_ints)
-            restart = (start, final, rng_states, next_double, drawn, draws)
+            restart = (start, final, rng_states, next_double, drawn)
             _step_envs(chunk * size, min(B, (chunk + 1) * size), action, weight_array,
                        advance_inputs, advance_constants, advance_outputs, switch,
                        evaluate_inputs, evaluate_constants, evaluate_outputs, ends, restart)
@@ -583,7 +602,7 @@ def _make_step(parallel, formulas):
                 last[stopped] = final[b]
                 stopped += 1
         return (True, end_state, info, switches, ended, obs,
-                rewards, terminated, truncated, last, drawn, min_separation, collision,
+                rewards, terminated, truncated, last, min_separation, collision,
                 tracking, formation_error, task_led)
 
     return numba.njit(cache=True, nogil=True, parallel=parallel)(step)
@@ -620,14 +639,15 @@ def threads() -> int:
 
 def _chunks(state):
     """How many chunks of environments to run in parallel: 1 (serial) for a small batch, else
-    a few per thread (:func:`threads`).  Serial in a forked process: GNU OpenMP, numba's usual
-    threading layer on Linux, ends a child forked after it started (a worker of
-    ``multiprocessing`` with the ``fork`` method)."""
+    one per thread (:func:`threads`): each chunk costs ~1.2 us more (at B = 1024 on one
+    thread, 128 chunks made a step 157 us slower than 2), and the environments' work differs
+    too little for smaller chunks to balance it better.  Serial in a forked
+    process: GNU OpenMP, numba's usual threading layer on Linux, ends a child forked after it
+    started (a worker of ``multiprocessing`` with the ``fork`` method)."""
     B, N = state.shape[0], state.shape[1]
     if _forked or B * N < PARALLEL_MIN_ROBOTS:
         return 1
-    count = threads()
-    return 1 if count == 1 else min(B, 4 * count)
+    return min(B, threads())
 
 
 def advance(state, *args):
@@ -703,10 +723,16 @@ def reference_actions(obs, num_robots, num_tasks, k1, k2, k3, K1, K2, gain, reac
 def uniforms(next_double, states, count):
     """``(E, count)``: ``count`` doubles from each of ``E`` bit generators, exactly what
     ``numpy.random.Generator.random(count)`` of each would draw (and advancing each the same):
-    ``next_double`` is their ``bit_generator.ctypes.next_double`` (one type of bit generator
-    for all), ``states`` their ``bit_generator.ctypes.state_address``."""
+    ``next_double`` is the address of their ``bit_generator.ctypes.next_double`` (one type of
+    bit generator for all, :func:`next_double_address`), ``states`` their
+    ``bit_generator.ctypes.state_address``."""
     out = np.empty((states.shape[0], count))
     for e in range(states.shape[0]):
         for k in range(count):
-            out[e, k] = next_double(states[e])
+            out[e, k] = _next_double(next_double, states[e])
     return out
+
+
+def next_double_address(bit_generator) -> int:
+    """The address of ``bit_generator.ctypes.next_double``, as :func:`uniforms` takes it."""
+    return ctypes.cast(bit_generator.ctypes.next_double, ctypes.c_void_p).value

@@ -106,7 +106,7 @@ def choose_backend(backend: str | None = None) -> str:
 
 
 # a PCG64's next_double: transition() takes one even when it draws nothing compiled
-_NEXT_DOUBLE = None if kernels is None else np.random.PCG64(0).ctypes.next_double
+_NEXT_DOUBLE = None if kernels is None else kernels.next_double_address(np.random.PCG64(0))
 
 
 class Generators(list):
@@ -253,6 +253,7 @@ class Simulation:
         self._restart = None  # the arrays of an environment just reset, see restart_template
         self._rng_states = {}  # the generators' state addresses, see _rng_table
         self._no_rngs = np.zeros(B, dtype=np.uintp)  # transition without compiled draws
+        self._drawn = np.empty((B, DISTURBANCE_DRAWS * N))  # transition's compiled draws
 
     @property
     def np_random(self) -> Generators:
@@ -400,26 +401,23 @@ class Simulation:
         or shared by two environments: drawn one by one), their ``next_double`` and whether
         every address is set, rebuilt when :attr:`np_random` changed; None without compiled
         code."""
-        if kernels is None or kernels.numba.config.DISABLE_JIT:
-            return None
         gens, cached = self._np_random, self._rng_states
         if cached.get("key") != (id(gens), gens.version):
             cached.clear()
             addresses = np.zeros(self.num_envs, dtype=np.uintp)
-            count = {}
+            count, pcg = {}, None
             for g in gens:
                 count[id(g)] = count.get(id(g), 0) + 1
             for b, g in enumerate(gens):
                 bits = getattr(g, "bit_generator", None)
                 if type(bits) is np.random.PCG64 and count[id(g)] == 1:
-                    addresses[b] = bits.ctypes.state_address
-                    cached.setdefault("next_double", bits.ctypes.next_double)
+                    addresses[b], pcg = bits.ctypes.state_address, bits
+            compiled = kernels is not None and not kernels.numba.config.DISABLE_JIT
+            table = ((addresses, kernels.next_double_address(pcg), bool(addresses.all()))
+                     if compiled and pcg is not None else None)
             # the list and its generators kept: their states stay where the addresses point
-            cached.update(key=(id(gens), gens.version), gens=gens, seen=list(gens),
-                          addresses=addresses, all=bool(addresses.all()))
-        if "next_double" not in cached:
-            return None
-        return cached["addresses"], cached["next_double"], cached["all"]
+            cached.update(key=(id(gens), gens.version), gens=gens, seen=list(gens), table=table)
+        return cached["table"]
 
     def _draw_disturbance(self, ids, rngs=None, u=None):
         """One fixed-size draw per episode and env ``ids[k]`` from its generator ``rngs[k]``
@@ -956,14 +954,15 @@ class Simulation:
             *self._evaluate_constants)
         return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
 
-    def transition(self, action, max_cycles):
+    def transition(self, action, max_cycles, name="action"):
         """One step of every environment with same-step autoreset, for the batched envs, when
         :attr:`fused` (the numba backend; ``reform``, ``slot_assignment`` "exchange",
         ``leader_rule`` "specialist", no barrier filter): in one compiled pass
         (``kernels.step``) what :meth:`step` ``(clip(action) * torque_limit)``,
         :meth:`evaluate` ``(clip(action))``, :meth:`episode_end` and :meth:`reset` ``(env_ids=
         the ended ones)`` do, with the same bits.  ``action (B, N, 2)`` C-contiguous float64
-        normalised torques, clipped into [-1, 1] in place.
+        normalised torques, clipped into [-1, 1] in place; if one is not finite, ValueError
+        (:func:`checks.finite_batch`, naming ``name``) and the step is not taken.
 
         Returns ``(obs, m, rewards, terminated, truncated, end, info, events, final, ended)``:
         the observations (of the next episode for the ended environments), the measurements of
@@ -979,7 +978,7 @@ class Simulation:
         p, terms = self.plant, self._plant_terms
         while True:  # the frame table is extended only when a step needs a row past its end
             (ready, end, info, switches, ended, obs, rewards, terminated, truncated, final,
-             drawn, *values) = kernels.step(
+             *values) = kernels.step(
                 self.state, self._heading, action, self.time, self.steps, self.current_zone,
                 self.active_zone,
                 p.mbar_v, p.mbar_w, p.coriolis, p.viscous, p.coulomb, terms["coriolis_on"],
@@ -987,10 +986,10 @@ class Simulation:
                 self._frames_to(1), self.leader, self.slots, self.offset_start,
                 self.offset_target, self.switch_time, self._prior_leader, self._prior_slots,
                 self.specialist, self.shape_offsets, *self._step_constants, max_cycles,
-                *self.restart_template(), next_double, addresses,
-                DISTURBANCE_DRAWS * self.num_robots)
+                *self.restart_template(), next_double, addresses, self._drawn)
             if ready:
                 break
+            checks.finite_batch(action, name)  # raises if the kernel stopped for an action
             last = int(self.steps.max()) + 1
             if last >= FRAME_TABLE_LIMIT:
                 raise ValueError("transition: needs fewer than FRAME_TABLE_LIMIT steps; use "
@@ -1002,12 +1001,12 @@ class Simulation:
         if len(ended) and (self._disturbed or not compiled):
             missing = addresses[ended] == 0  # drawn one by one
             if self._disturbed:
-                u = drawn[ended]
+                u = self._drawn[ended]
                 if missing.any():
                     u[missing] = self._uniforms(ended[missing], None, u.shape[1])
                 self._draw_disturbance(ended, u=u)
             elif missing.any():  # nothing to use: the streams move on
-                self._uniforms(ended[missing], None, drawn.shape[1])
+                self._uniforms(ended[missing], None, self._drawn.shape[1])
         return (obs, dict(zip(STEP_MEASUREMENTS, values, strict=True)), rewards, terminated,
                 truncated, end, info, events, final, ended)
 

@@ -155,12 +155,14 @@ class BatchedFormationEnv:
         """One step of every environment, with same-step autoreset (see the module docstring)."""
         if self._obs is None:
             raise ValueError("step: call reset() before the first step()")
-        action = self._check_actions(actions)
-        if self.action_fn is not None:
-            action = self._check_actions(self.action_fn(self._obs, action), "action_fn(obs, a)")
         sim = self.sim
-        if self._fused and sim.fused:
-            return self._fused_step(action)
+        fused = self._fused and sim.fused  # then the compiled step tests the actions are finite
+        name = "actions" if self.action_fn is None else "action_fn(obs, a)"
+        action = self._check_actions(actions, finite=not fused or self.action_fn is not None)
+        if self.action_fn is not None:
+            action = self._check_actions(self.action_fn(self._obs, action), name, not fused)
+        if fused:
+            return self._fused_step(action, name)
         checks.clip_unit(action)
         events = sim.step(action * self.torque_limit)
         obs, m, rewards = sim.evaluate(action)
@@ -178,10 +180,10 @@ class BatchedFormationEnv:
         self._obs = obs
         return obs, rewards, terminated, truncated, infos
 
-    def _fused_step(self, action):
+    def _fused_step(self, action, name):
         """:meth:`step` by one compiled pass (``Simulation.transition``): the same numbers."""
         (obs, m, rewards, terminated, truncated, end, info, events, last,
-         ended) = self.sim.transition(action, self.max_cycles)
+         ended) = self.sim.transition(action, self.max_cycles, name)
         final = np.empty(self.num_envs, dtype=object)  # all None: Gymnasium 1.x's same-step form
         for b, rows in zip(ended.tolist(), last):  # views of last, which holds only these rows
             final[b] = rows
@@ -206,9 +208,9 @@ class BatchedFormationEnv:
 
     # --- helpers ---------------------------------------------------------------------------------
 
-    def _check_actions(self, actions, name="actions"):
+    def _check_actions(self, actions, name="actions", finite=True):
         """``(B, N, 2)`` float64 array (a copy), or ValueError."""
-        return checks.batch_actions(actions, self.num_envs, self.num_robots, name)
+        return checks.batch_actions(actions, self.num_envs, self.num_robots, name, finite)
 
     def _poses(self, options):
         poses = checks.reset_options(options, RESET_OPTIONS, stacklevel=4).get("poses")

@@ -169,7 +169,7 @@ def test_same_bits_for_every_thread_count(monkeypatch):
     try:
         for n in (1, 2):
             numba.set_num_threads(n)
-            assert kernels._chunks(np.empty((ENVS, 3, 5))) == (1 if n == 1 else 8)
+            assert kernels._chunks(np.empty((ENVS, 3, 5))) == n
             runs.append(run_batch(sc, ENVS, 40))
     finally:
         numba.set_num_threads(threads)

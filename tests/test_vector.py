@@ -144,6 +144,40 @@ def test_bad_actions_and_arguments_raise_value_errors_naming_the_problem():
         venv.reset(options={"speed": 1})
 
 
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_a_non_finite_action_raises_before_the_step_naming_its_source(backend):
+    """The compiled step tests the actions it is given are finite (numba backend) before it
+    changes anything: a NaN from ``action_fn`` raises naming ``action_fn(obs, a)`` and the env
+    and robot, as the numpy path does, and the batch is left as it was; a NaN in the actions
+    themselves is refused before ``action_fn`` sees them."""
+    seen = []
+
+    def residual(obs, a):
+        seen.append(a.copy())
+        out = a.copy()
+        out[2, 1, 1] = np.inf if len(seen) == 2 else out[2, 1, 1]
+        return out
+
+    venv = BatchedFormationEnv("paper", 400, action_fn=residual, backend=backend)
+    assert venv._fused == (backend == "numba")
+    venv.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (400, 3, 2))
+    venv.step(actions)
+    before = [a.copy() for a in (venv.sim.state, venv.sim.time, venv.sim.steps, venv.sim.leader)]
+    with pytest.raises(ValueError, match=r"action_fn\(obs, a\)\[2, 1\] \(env 2, robot_1\): "
+                                         r"expected finite numbers, got \[.*, inf\]"):
+        venv.step(actions)
+    for was, now in zip(before, (venv.sim.state, venv.sim.time, venv.sim.steps, venv.sim.leader)):
+        assert np.array_equal(was, now)
+    bad = actions.copy()
+    bad[399, 0, 0] = np.nan
+    with pytest.raises(ValueError, match=r"^actions\[399, 0\] \(env 399, robot_0\)"):
+        venv.step(bad)
+    assert len(seen) == 2  # the NaN never reached action_fn
+    venv.step(actions)  # and the env steps on
+    assert len(seen) == 3 and not np.array_equal(venv.sim.time, before[1])
+
+
 def test_reset_poses_option():
     venv = BatchedFormationEnv("paper", 2)
     poses = np.array([[0.0, 0.0, 0.1], [0.0, 3.0, 0.2], [0.0, -3.0, -0.3]])
