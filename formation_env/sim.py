@@ -105,7 +105,7 @@ def choose_backend(backend: str | None = None) -> str:
     return "numba" if backend != "numpy" and kernels is not None else "numpy"
 
 
-# a PCG64's next_double: transition() takes one even when it draws nothing compiled
+# a PCG64's next_double (its address): transition() takes one even when it draws nothing
 _NEXT_DOUBLE = None if kernels is None else kernels.next_double_address(np.random.PCG64(0))
 
 
@@ -268,6 +268,7 @@ class Simulation:
     def __getstate__(self):
         state = dict(self.__dict__)
         state["_rng_states"] = {}  # addresses in this process's memory
+        state.pop("_drawn", None)  # scratch, made anew
         return state
 
     def __setstate__(self, state):
@@ -275,6 +276,7 @@ class Simulation:
             state["_np_random"] = Generators(state.pop("np_random"))
         self.__dict__.update(state)
         self._rng_states = {}
+        self._drawn = np.empty((self.num_envs, DISTURBANCE_DRAWS * self.num_robots))
         if self.backend == "numba" and kernels is None:  # unpickled where numba is missing
             self.backend = "numpy"
             self.fused = False
@@ -398,9 +400,9 @@ class Simulation:
 
     def _rng_table(self):
         """The state addresses ``(B,)`` of the environments' generators (0: none, not a PCG64,
-        or shared by two environments: drawn one by one), their ``next_double`` and whether
-        every address is set, rebuilt when :attr:`np_random` changed; None without compiled
-        code."""
+        or shared by two environments: drawn one by one), the address of their
+        ``next_double`` (``kernels.next_double_address``) and whether every address is set,
+        rebuilt when :attr:`np_random` changed; None without compiled code or a PCG64."""
         gens, cached = self._np_random, self._rng_states
         if cached.get("key") != (id(gens), gens.version):
             cached.clear()
