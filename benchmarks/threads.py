@@ -116,5 +116,6 @@ def _peer(kernel, seconds):
 
     return (*_rates(peer), peer)
 
+
 if __name__ == "__main__":
     main()

@@ -101,7 +101,7 @@ def _zone_of(cx, cy, bounds):
 def _next_double(typingctx, function, state):
     """``function(state)`` for the addresses (integers) of a bit generator's C ``double
     next_double(void *state)`` and of its state: numba types a ctypes function argument in
-    Python (~2 us a call), an integer in C."""
+    Python at every call, an integer in C."""
     def codegen(context, builder, signature, args):
         pointer = ir.IntType(8).as_pointer()
         call = builder.inttoptr(args[0], ir.FunctionType(ir.DoubleType(), [pointer]).as_pointer())
@@ -639,9 +639,9 @@ def threads() -> int:
 
 def _chunks(state):
     """How many chunks of environments to run in parallel: 1 (serial) for a small batch, else
-    one per thread (:func:`threads`): each chunk costs ~1.2 us more (at B = 1024 on one
-    thread, 128 chunks made a step 157 us slower than 2), and the environments' work differs
-    too little for smaller chunks to balance it better.  Serial in a forked process: GNU
+    one per thread (:func:`threads`): each chunk costs its own set-up (its tuples of arrays,
+    a call), and the environments' work differs too little for smaller chunks to balance it
+    better.  Serial in a forked process: GNU
     OpenMP, numba's usual threading layer on Linux, ends a child forked after it started (a
     worker of ``multiprocessing`` with the ``fork`` method)."""
     B, N = state.shape[0], state.shape[1]

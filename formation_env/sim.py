@@ -956,7 +956,7 @@ class Simulation:
             *self._evaluate_constants)
         return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
 
-    def transition(self, action, max_cycles, name="action"):
+    def transition(self, action, max_cycles, name="actions"):
         """One step of every environment with same-step autoreset, for the batched envs, when
         :attr:`fused` (the numba backend; ``reform``, ``slot_assignment`` "exchange",
         ``leader_rule`` "specialist", no barrier filter): in one compiled pass

@@ -150,6 +150,8 @@ def test_a_non_finite_action_raises_before_the_step_naming_its_source(backend):
     changes anything: a NaN from ``action_fn`` raises naming ``action_fn(obs, a)`` and the env
     and robot, as the numpy path does, and the batch is left as it was; a NaN in the actions
     themselves is refused before ``action_fn`` sees them."""
+    if backend == "numba":
+        pytest.importorskip("numba")
     seen = []
 
     def residual(obs, a):
