@@ -124,7 +124,9 @@ FIT_SIZES = (64, 256, 1024, 4096)
 def _one_thread_fit(rounds=5, seconds=0.2):
     """``(fixed, per_env)`` seconds of a step on one thread, a straight line fitted to the
     fastest of ``rounds`` runs at each of ``FIT_SIZES`` (taken in turns): the fixed part runs
-    on one thread at any thread count, the per-environment part is what threads share."""
+    on one thread at any thread count, the per-environment part is what threads share (all of
+    it but the compiled step's two short serial passes over the batch, so the bound is a
+    little high)."""
     numba.set_num_threads(1)
     steps = []
     for size in FIT_SIZES:
