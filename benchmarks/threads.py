@@ -30,6 +30,7 @@ import formation_env
 
 B, RUNS, SECONDS, GAP = 1024, 9, 0.3, 60e-6
 TARGET_RATIO, TARGET_RATE = 1.7, 8e6  # the 2-thread targets at B = 1024 (README, Limits)
+FIT_SIZES = (64, 256, 1024, 4096)  # the batch sizes of _one_thread_fit
 
 
 @numba.njit(parallel=True, nogil=True)
@@ -45,13 +46,23 @@ def _arithmetic(out, work):
 @numba.njit(parallel=True, nogil=True)
 def _trigonometry(out, work):
     """The same with a sine and a cosine per term: one call of libm's ``sincos``, as the step
-    makes for each heading (about a third of its time on one thread)."""
+    makes for each heading (its largest single cost)."""
     for c in numba.prange(out.shape[0]):
         total = 0.0
         for k in range(work):
             x = k * 1e-3 + out[c]
             total += math.sin(x) + math.cos(x)
         out[c] = total * 1e-300
+
+
+def _rate(call, seconds):
+    """Calls/s of ``call`` over a run of about ``seconds``, after one untimed call."""
+    call()
+    start, calls = time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        call()
+        calls += 1
+    return calls / (time.perf_counter() - start)
 
 
 def _rates(call, counts=(1, 2), rounds=None):
@@ -68,12 +79,7 @@ def _rates(call, counts=(1, 2), rounds=None):
     for _ in range(RUNS):
         for threads in counts:
             numba.set_num_threads(threads)
-            call()
-            start, calls = time.perf_counter(), 0
-            while time.perf_counter() - start < SECONDS:
-                call()
-                calls += 1
-            runs[threads].append(calls / (time.perf_counter() - start))
+            runs[threads].append(_rate(call, SECONDS))
         if rounds is not None:
             rounds.append({t: r[-1] for t, r in runs.items()})
     ratios = np.array(runs[counts[-1]]) / np.array(runs[counts[0]])
@@ -85,20 +91,19 @@ def main():
     venv = formation_env.BatchedFormationEnv("paper", num_envs=B)
     venv.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, (B, venv.num_robots, 2)).astype(np.float32)
-    rounds = []
+    rounds, agents = [], B * venv.num_robots
     steps, ratio, fastest = _rates(lambda: venv.step(actions), rounds=rounds)
     for t in (1, 2):
-        print(f"{t} thread(s): {steps[t] * B * venv.num_robots / 1e6:.2f} M agent-steps/s")
+        print(f"{t} thread(s): {steps[t] * agents / 1e6:.2f} M agent-steps/s")
     print(f"2 threads / 1 thread: {ratio:.2f}")
-    agents = B * venv.num_robots
     met = sum(r[2] >= TARGET_RATIO * r[1] and r[2] * agents >= TARGET_RATE for r in rounds)
     print(f"rounds at the target ({TARGET_RATIO}x one thread and {TARGET_RATE / 1e6:g} M "
           f"agent-steps/s on 2 threads): {met} of {len(rounds)}; each round's 2-thread "
           f"M agent-steps/s and ratio: " + ", ".join(
               f"{r[2] * agents / 1e6:.1f} {r[2] / r[1]:.2f}x" for r in rounds))
     # the fastest run of each count (timeit's estimator: the noise only ever slows a run)
-    print(f"fastest runs: {fastest[1] * B * venv.num_robots / 1e6:.2f} and "
-          f"{fastest[2] * B * venv.num_robots / 1e6:.2f} M agent-steps/s, "
+    print(f"fastest runs: {fastest[1] * agents / 1e6:.2f} and "
+          f"{fastest[2] * agents / 1e6:.2f} M agent-steps/s, "
           f"2 threads / 1 thread: {fastest[2] / fastest[1]:.2f}")
 
     for kernel, name in ((_arithmetic, "arithmetic"), (_trigonometry, "sin/cos")):
@@ -118,9 +123,6 @@ def main():
           f"an empty region on one thread, the rest shared)")
 
 
-FIT_SIZES = (64, 256, 1024, 4096)
-
-
 def _one_thread_fit(rounds=5, seconds=0.2):
     """``(fixed, per_env)`` seconds of a step on one thread, a straight line fitted to the
     fastest of ``rounds`` runs at each of ``FIT_SIZES`` (taken in turns): the fixed part runs
@@ -138,12 +140,7 @@ def _one_thread_fit(rounds=5, seconds=0.2):
     fastest = [math.inf] * len(steps)
     for _ in range(rounds):
         for k, step in enumerate(steps):
-            step()
-            start, calls = time.perf_counter(), 0
-            while time.perf_counter() - start < seconds:
-                step()
-                calls += 1
-            fastest[k] = min(fastest[k], (time.perf_counter() - start) / calls)
+            fastest[k] = min(fastest[k], 1.0 / _rate(step, seconds))
     per_env, fixed = np.polyfit(FIT_SIZES, fastest, 1)
     return float(fixed), float(per_env)
 

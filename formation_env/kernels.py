@@ -641,9 +641,9 @@ def _chunks(state):
     """How many chunks of environments to run in parallel: 1 (serial) for a small batch, else
     one per thread (:func:`threads`): each chunk costs its own set-up (its tuples of arrays,
     a call), and the environments' work differs too little for smaller chunks to balance it
-    better.  Serial in a forked process: GNU
-    OpenMP, numba's usual threading layer on Linux, ends a child forked after it started (a
-    worker of ``multiprocessing`` with the ``fork`` method)."""
+    better.  Serial in a forked process: GNU OpenMP, numba's usual threading layer on Linux,
+    ends a child forked after it started (a worker of ``multiprocessing`` with the ``fork``
+    method)."""
     B, N = state.shape[0], state.shape[1]
     if _forked or B * N < PARALLEL_MIN_ROBOTS:
         return 1
