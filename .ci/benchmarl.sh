@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# CI: BenchMARL on the env (formation_env.integrations.benchmarl), in its own venv.
+# CI: BenchMARL on the env (formation_env.adapters.benchmarl), in its own venv.
 #
 # BenchMARL 1.5.2 pins torchrl<0.12 (so tensordict<0.12), while the main venv has torchrl 0.15,
 # so it gets .venv-benchmarl (BENCHMARL_VENV to put it elsewhere).  The CPU build of torch goes

@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from baselines.rollout import episode_figures, rollout
-from formation_env import policies, stats
+from formation_env import policies
+from formation_env.analysis import stats
+from formation_env.core.simulation import Simulation
 from formation_env.scenario import load_scenario
-from formation_env.sim import Simulation
 
 COMPONENTS = ("payload", "viscous", "coulomb", "torque_bias", "torque_amplitude")
 OFF = {"payload": [0.0, 0.0], "viscous": [0.0, 0.0], "coulomb": [0.0, 0.0],

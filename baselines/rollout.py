@@ -7,7 +7,7 @@ controller: ``policy.reset(num_envs)`` once, then ``policy.act(obs) -> actions``
 ``(B, N, obs_dim)`` observations (the classes of :mod:`formation_env.policies`).  The env's
 same-step autoreset is harmless: samples after an episode's end are masked out (``alive``).
 
-The per-episode figures are :func:`formation_env.metrics.batch_metrics` of the record.
+The per-episode figures are :func:`formation_env.analysis.metrics.batch_metrics` of the record.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from formation_env import metrics
+from formation_env.analysis import metrics
+from formation_env.envs.batched import BatchedFormationEnv
 from formation_env.scenario import load_scenario
-from formation_env.vector import BatchedFormationEnv
 
 
 @dataclass
@@ -98,7 +98,7 @@ def rollout(scenario, policy, seeds, max_cycles=None, backend=None, **overrides)
 
 
 def episode_figures(ep: Episodes, **kwargs) -> dict:
-    """:func:`formation_env.metrics.separated_metrics` of a rollout, arrays ``(B,)``."""
+    """:func:`formation_env.analysis.metrics.separated_metrics` of a rollout, arrays ``(B,)``."""
     return metrics.separated_metrics(ep.time, ep.alive, ep.active_zone, ep.formation_error,
                                      ep.tracking_error, ep.body_gap, ep.min_separation,
                                      ep.collision, ep.action, ep.completed, **kwargs)

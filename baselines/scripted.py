@@ -23,7 +23,7 @@ Usage::
         --slot-assignment min_travel --out out/mine --video
 
 ``--leader-rule`` and ``--slot-assignment`` override the scenario's ``[control]`` choices
-(``formation_env.zones``): the paper's fixed ``specialist`` or the ``nearest_capable`` robot
+(``formation_env.core.zones``): the paper's fixed ``specialist`` or the ``nearest_capable`` robot
 with the zone's skill; the paper's ``exchange`` of old and new leader's slots or the
 ``min_travel`` assignment (Hungarian).  ``--set section.key=value`` overrides any other
 scenario key (e.g. ``--set control.repulsion_gain=0`` for a run without repulsion).  Errors in
@@ -40,8 +40,9 @@ from pathlib import Path
 import numpy as np
 
 import formation_env
-from formation_env import metrics, plotting, zones
-from formation_env.metrics import Trajectory
+from formation_env.analysis import metrics, plotting
+from formation_env.analysis.metrics import Trajectory
+from formation_env.core import zones
 from formation_env.scenario import merge_overrides
 
 
@@ -178,14 +179,14 @@ def _zone_index(name, zone_names) -> int:
 
 
 def _event(e, names) -> dict:
-    """An info's switch event with robot indices (what :mod:`formation_env.metrics` uses)."""
+    """An info's switch event with robot indices (what :mod:`analysis.metrics` uses)."""
     return dict(e, old_leader=names.index(e["old_leader"]), new_leader=names.index(e["new_leader"]))
 
 
 def record_episode(env, policy, seed, progress=True, frame_every=None):
     """Run ``policy`` in ``env`` from ``reset(seed)`` to the episode's end.
 
-    Returns the :class:`~formation_env.metrics.Trajectory` and the rendered frames (the reset
+    Returns the :class:`~analysis.metrics.Trajectory` and the rendered frames (the reset
     and every ``frame_every``-th step, if given).
     """
     from tqdm import tqdm

@@ -7,20 +7,20 @@ For each policy of :data:`formation_env.policies.CLASSICAL` (``reference``, ``ob
 and the repulsion gain ``K_a`` (the repulsion range ``L`` stays: the reward uses it too; ``K``
 at most ``1 / dt``, see below), plus
 the observer's filter ``alpha`` or the integral gains ``ki``, and writes the best of each to
-``formation_env/scenarios/tuned/<scenario>.toml``, which ships with the scenarios and which
+``formation_env/scenario/files/tuned/<scenario>.toml``, which ships with the scenarios and which
 :func:`formation_env.policies.make_policy` reads with ``tuned=True``.
 
 Objective (minimised), the mean over the tuning episodes of
 ``steady formation RMS + steady tracking RMS + 0.1 * RMS normalised torque`` (metres; the effort
 term costs 1 cm per 0.1 of RMS torque, about the reference's whole RMS torque on
 ``paper_disturbed``), i.e. steady tracking under disturbance plus effort
-(:func:`formation_env.metrics.separated_metrics`).  Safety is a constraint, not a cost: a trial is
+(:func:`analysis.metrics.separated_metrics`).  Safety is a constraint, not a cost: a trial is
 feasible only if no tuning episode has a collision, every episode completes and the smallest
 body gap over all of them is at least ``MIN_GAP = 0.05 m``.  Optuna's TPE sampler
 (``Trial.set_constraint``, seeded) handles the constraint; the scenario's own gains and the
 hand-tuned set of issue 14 are the first trials.
 
-Seeds: the tuning set of :data:`formation_env.stats.SEEDS` (the first ``--episodes`` of it),
+Seeds: the tuning set of :data:`analysis.stats.SEEDS` (the first ``--episodes`` of it),
 disjoint from the training and held-out sets.  Each trial is one batched rollout of all the
 tuning episodes (:mod:`baselines.rollout`).
 """
@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from baselines.rollout import episode_figures, rollout
-from formation_env import policies, stats
+from formation_env import policies
+from formation_env.analysis import stats
 from formation_env.scenario import load_scenario
 
 # The velocity loop dv/dt = K (v_c - v) is closed once per step dt = 0.05 s, so its discrete pole

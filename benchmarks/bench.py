@@ -47,8 +47,7 @@ import numpy as np  # noqa: E402
 
 import formation_env  # noqa: E402
 from benchmarks.peers import uniform_actions  # noqa: E402
-from formation_env import formation  # noqa: E402
-from formation_env import sim as simulation  # noqa: E402
+from formation_env.core import formation, simulation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "performance.md"
@@ -495,7 +494,7 @@ autoresets.  Each formula is one per-element function (`robot.py`, `control.py`,
 on whole `(B, N)` arrays, where a step of a few robots is ~200 calls of ~0.5 us each and a large
 batch many passes over memory (the numpy figures above).
 
-The default backend is `formation_env/kernels.py` (numba, the `fast` extra): `advance` is
+The default backend is `backends/numba/step.py` (numba, the `fast` extra): `advance` is
 `Simulation.step` (clip, disturbance, RK4 with friction, angle wrap, formation centres and zone
 tests) and `evaluate` is `snapshot` + `observations` + `measurements` + `rewards`, each one
 compiled loop over environments and robots that calls the very same per-element functions,

@@ -35,7 +35,7 @@ if str(ROOT) not in sys.path:
 
 def _timed_plans(run):
     """``run()``'s result and the seconds spent in ``reform.plan`` meanwhile."""
-    from formation_env import reform
+    from formation_env.planning import reform
 
     plan, spent = reform.plan, [0.0]
 
@@ -55,7 +55,7 @@ def _timed_plans(run):
 
 def legacy_rate(scenario, seconds, rule="specialist"):
     from benchmarks.legacy_leader import LeaderSelectWrapper
-    from formation_env import reform
+    from formation_env.planning import reform
 
     w = LeaderSelectWrapper(scenario)
     w.reset(seed=0)  # (compiles the planner's loops, if they are not in numba's cache)
@@ -78,7 +78,7 @@ def legacy_rate(scenario, seconds, rule="specialist"):
 
 
 def vec_rate(scenario, num_envs, seconds, backend=None, rule="specialist"):
-    from formation_env import reform
+    from formation_env.planning import reform
     from formation_env.wrappers import LeaderSelectVecEnv
 
     venv = LeaderSelectVecEnv(scenario, num_envs, seed=0, backend=backend)
@@ -100,8 +100,7 @@ def vec_rate(scenario, num_envs, seconds, backend=None, rule="specialist"):
 def scenario_of(name, reform=None):
     """A built-in scenario (for ``generated`` the family's mission 0), with ``control.reform``
     overridden by ``reform`` unless it is None."""
-    from formation_env import generate
-    from formation_env.scenario import load_scenario
+    from formation_env.scenario import generate, load_scenario
 
     family = generate.family(name)
     scenario = load_scenario(name) if family is None else family.draw(family.mission_seed(0, 0))
@@ -120,10 +119,10 @@ def main(argv=None):
     p.add_argument("--reform", default=None, choices=["exchange", "planned"],
                    help="override the scenario's control.reform (both envs)")
     p.add_argument("--memo-size", type=int, default=None,
-                   help="cases reform.plan keeps (formation_env.reform.MEMO_SIZE; 0: none)")
+                   help="cases reform.plan keeps (reform.MEMO_SIZE; 0: none)")
     args = p.parse_args(argv)
     if args.memo_size is not None:
-        from formation_env import reform
+        from formation_env.planning import reform
 
         reform.MEMO_SIZE = args.memo_size
         reform.clear_memo()

@@ -1,4 +1,4 @@
-# Frozen copy of formation_env/wrappers/leader.py before issue 15 (the per-step numpy drive), the
+# Frozen copy of formation_env/envs/leader_choice.py before issue 15 (the per-step numpy drive), the
 # baseline of benchmarks/leader_decisions.py.  Not used by the package.
 """Learned leader selection: the coordinator as a single-agent Gymnasium env.
 
@@ -72,7 +72,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from formation_env import formation, metrics, zones
+from formation_env.analysis import metrics
+from formation_env.core import formation, zones
 from formation_env.scenario import Scenario
 
 PER_ROBOT = 8
@@ -88,7 +89,7 @@ class LeaderSelectWrapper(gym.Env):
     def __init__(self, env="six_robots", shuffle_robots=True, start_jitter=0.0, heading_jitter=0.0,
                  length_scale=5.0, settle_threshold=0.2, safe_distance=1.0, w_formation=1.0,
                  w_separation=5.0, w_task=1.0, w_collision=100.0, max_cycles=None, **overrides):
-        from formation_env.env import parallel_env
+        from formation_env.envs.parallel import parallel_env
         from formation_env.policies import ReferencePolicy
 
         if isinstance(env, (str, Path, Scenario)):

@@ -30,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 import formation_env
-from formation_env import formation, reform, robot
-from formation_env.sim import Simulation
+from formation_env.core import formation, robot
+from formation_env.core.simulation import Simulation
+from formation_env.planning import reform
 
 SETTLE = 0.05  # m
 
@@ -112,7 +113,7 @@ def plan_figures(sim, b):
     """At a switch of env ``b``: the planned transition's end ``plan_s`` [s after the switch]
     (0 for exchange and blend), the time it waits for a transition under way ``wait_s``
     (:meth:`Simulation._interrupt_plans`), and ``bound_s``, the least duration of its slowest
-    move under the planner's velocity bounds (:func:`formation_env.reform.move_time_bound`,
+    move under the planner's velocity bounds (:func:`formation_env.planning.reform.move_time_bound`,
     ramps aside): how far from as fast as the bounds allow the plan is."""
     if sim.scenario.control.reform != "planned":
         return dict(plan_s=0.0, wait_s=0.0, bound_s=0.0)

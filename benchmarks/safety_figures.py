@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_env import safety
+from formation_env.core import safety
+from formation_env.core.simulation import Simulation
 from formation_env.scenario import load_scenario
-from formation_env.sim import Simulation
 
 VARIANTS = {  # label: control overrides
     "exchange + potential (the paper)": dict(reform="exchange", safety="potential"),

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from formation_env import spec
+from formation_env.core import spec
 
 NUMERIC_KINDS = "biuf"  # NumPy dtype kinds accepted as numbers: bool, int, uint, float
 RESET_OPTIONS = ("poses", "scenario", "robot_order")  # every key some formation env understands

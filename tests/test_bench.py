@@ -33,7 +33,7 @@ def test_quick_benchmark_produces_positive_finite_figures(tmp_path):
 
 def test_scaled_scenarios_are_valid_and_switch_leaders():
     from benchmarks.bench import scaled_scenario
-    from formation_env.sim import Simulation
+    from formation_env.core.simulation import Simulation
 
     for n in (3, 10, 100):
         s = scaled_scenario(n)

@@ -1,4 +1,4 @@
-"""BenchMARL trains on the env through formation_env.integrations.benchmarl (MAPPO, IPPO, MASAC;
+"""BenchMARL trains on the env through formation_env.adapters.benchmarl (MAPPO, IPPO, MASAC;
 from scratch and as a residual), and the baseline script's evaluation is run_control_episode's.
 The training tests run in the BenchMARL venv (.ci/benchmarl.sh) and are skipped where BenchMARL
 is not installed; the evaluation loop's own tests (the reference rows, the dealt start slots)
@@ -22,7 +22,7 @@ if extras.available("benchmarl"):
     from benchmarl.experiment import Experiment
     from benchmarl.models.mlp import MlpConfig
 
-    from formation_env.integrations.benchmarl import FormationTask, experiment_config
+    from formation_env.adapters.benchmarl import FormationTask, experiment_config
 else:
     MappoConfig = IppoConfig = MasacConfig = None
 needs_benchmarl = pytest.mark.skipif(not extras.available("benchmarl"),
@@ -202,7 +202,7 @@ def test_dealt_start_slots_make_six_robots_episodes_differ():
 def test_task_deals_robots_at_every_reset():
     """``FormationTask(deal_robots=True)``: the env under TorchRL deals the robots anew at each
     reset, from the seeded generator (``[seed, 13]``, as the evaluation draws)."""
-    from formation_env.integrations.benchmarl import make_parallel_env
+    from formation_env.adapters.benchmarl import make_parallel_env
 
     env = make_parallel_env(dict(scenario="six_robots", deal_robots=True))
     base = env.unwrapped

@@ -147,7 +147,7 @@ def test_centralized_reward_is_the_mean_or_the_sum_of_the_agents(mode):
 
 
 def test_help_of_the_aec_factory_shows_the_env_page():
-    doc = formation_env.env.__doc__
+    doc = formation_env.envs.parallel.__doc__
     for section in ("Observation space", "Action space", "Rewards", "Episode end", "Arguments",
                     "Version history"):
         assert section in doc, section

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from formation_env import control, formation, robot, zones
+from formation_env.core import control, formation, robot, zones
+from formation_env.core.simulation import Simulation
 from formation_env.scenario import load_scenario, parse_scenario
-from formation_env.sim import Simulation
 
 RNG = np.random.default_rng(12345)
 

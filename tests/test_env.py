@@ -25,9 +25,9 @@ from pettingzoo.test import (
 )
 
 import formation_env
-from formation_env import spec
-from formation_env.env import FormationParallelEnv, env, parallel_env
-from formation_env.sim import Simulation
+from formation_env.core import spec
+from formation_env.core.simulation import Simulation
+from formation_env.envs.parallel import FormationParallelEnv, env, parallel_env
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = formation_env.builtin_scenarios()
@@ -604,7 +604,7 @@ def test_registered_in_pettingzoo():
 
 
 def test_docstring_documents_every_observation_and_info():
-    module = sys.modules["formation_env.env"]  # ``formation_env.env`` is the AEC factory
+    module = sys.modules["formation_env.envs.parallel"]
     assert isinstance(module, types.ModuleType) and callable(formation_env.env)
     doc = module.__doc__
     # the observation table: index, name and bound of every own column, then the neighbours'

@@ -4,9 +4,13 @@ import numpy as np
 import pytest
 
 import formation_env
-from formation_env import generate
-from formation_env.generate import MissionFamily, check_mission, generate_raw, generate_scenario
-from formation_env.scenario import parse_scenario, to_raw
+from formation_env.scenario import generate, parse_scenario, to_raw
+from formation_env.scenario.generate import (
+    MissionFamily,
+    check_mission,
+    generate_raw,
+    generate_scenario,
+)
 
 pytest.importorskip("numba")
 

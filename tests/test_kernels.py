@@ -21,12 +21,12 @@ from hypothesis import strategies as st
 
 import formation_env
 from benchmarks.bench import scaled_scenario
-from formation_env import control, formation, measures, ops, robot, zones
+from formation_env.core import control, formation, measures, ops, robot, zones
+from formation_env.core.simulation import Simulation
 from formation_env.scenario import load_scenario
-from formation_env.sim import Simulation
 
 numba = pytest.importorskip("numba")  # the optional ``fast`` extra
-kernels = pytest.importorskip("formation_env.kernels")
+kernels = pytest.importorskip("formation_env.backends.numba.step")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENVS = 400  # of the paper scenario: a batch the kernels step in parallel
 assert ENVS * 3 >= kernels.PARALLEL_MIN_ROBOTS
@@ -181,8 +181,8 @@ def test_same_bits_for_every_thread_count(monkeypatch):
 
 CACHED = f"""
 import hashlib, json, numba, numpy as np
-from formation_env import kernels
-from formation_env.sim import Simulation
+from formation_env.backends.numba import step as kernels
+from formation_env.core.simulation import Simulation
 numba.set_num_threads(2)
 sim = Simulation("paper_disturbed", {ENVS}, backend="numba")
 sim.reset(seeds=range({ENVS}))
@@ -284,7 +284,7 @@ import sys
 sys.modules["numba"] = None  # as if numba were not installed
 import numpy as np
 import formation_env
-from formation_env import sim
+from formation_env.core import simulation as sim
 assert sim.kernels is None and sim.choose_backend() == "numpy"
 env = formation_env.parallel_env("paper")
 obs, _ = env.reset(seed=0)
@@ -429,7 +429,7 @@ def test_each_compiled_formula_equals_its_numpy_use(name):
 
 FORKED = f"""
 import os, numpy as np
-from formation_env.sim import Simulation
+from formation_env.core.simulation import Simulation
 B = {ENVS}
 sim = Simulation("paper", B, backend="numba")
 sim.reset(seeds=range(B))
@@ -545,7 +545,7 @@ def test_one_pass_step_extends_the_frame_table_a_step_needs():
     for x, y in zip(out["numba"][:4], out["numpy"][:4], strict=True):
         np.testing.assert_array_equal(x, y)
     assert out["numba"][4]["episode_step"].tolist() == [rows, 6]
-    sim.steps[0] = formation_env.sim.FRAME_TABLE_LIMIT
+    sim.steps[0] = formation_env.core.simulation.FRAME_TABLE_LIMIT
     with pytest.raises(ValueError, match="FRAME_TABLE_LIMIT"):
         envs["numba"].step(np.zeros((2, 3, 2), np.float32))
 

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 import formation_env
-from formation_env import metrics, spec
+from formation_env.analysis import metrics
+from formation_env.core import spec
 from formation_env.policies import ReferencePolicy
 from formation_env.wrappers import LeaderSelectVecEnv, LeaderSelectWrapper
 
@@ -139,7 +140,7 @@ def test_observation_columns_and_rules():
                         after = before.copy()
                         after[[old, j]] = before[[j, old]]
                     else:
-                        after = formation_env.zones.min_travel_slots(P, slots[0], j)
+                        after = formation_env.core.zones.min_travel_slots(P, slots[0], j)
                     total.append(np.linalg.norm(P - slots[0][after], axis=-1).sum())
                 np.testing.assert_allclose(rows[b, :, col["total_travel"]],
                                            np.array(total) / venv.length_scale, rtol=1e-5)
@@ -256,7 +257,7 @@ def test_render_mode_refusals():
 
 
 def test_predicted_reform_time_and_the_rule():
-    from formation_env import zones
+    from formation_env.core import zones
 
     delta = np.array([[[2.0, 0.0], [0.0, 0.1], [0.1, -4.0]]])
     t = zones.predicted_reform_time(delta, np.array([1.0]), k1=1.0, k3=2.0)
@@ -297,7 +298,7 @@ def test_docstring_table_is_the_spec_layout():
 
 
 def test_waiting_envs_keep_their_state_and_do_not_switch():
-    from formation_env.sim import Simulation
+    from formation_env.core.simulation import Simulation
 
     batch, single = Simulation("paper", 2), Simulation("paper", 1)
     batch.reset(seeds=[0, 0])
@@ -379,7 +380,7 @@ def test_compiled_segments_equal_the_python_loop(scenario, num_envs, steps, kwar
 
 
 def test_compiled_segments_apply_where_they_can():
-    from formation_env import segment_kernels
+    from formation_env.backends.numba import segments as segment_kernels
 
     assert LeaderSelectVecEnv("six_robots", 2, seed=0).compiled_segments
     assert not LeaderSelectVecEnv("six_robots", 2, seed=0, backend="numpy").compiled_segments
@@ -393,7 +394,7 @@ def test_compiled_segments_apply_where_they_can():
 def _decisions(defer, scenario, num_envs, steps, seed=7, **kwargs):
     """Every result of ``steps`` decisions (random and rule choices alternating), the state
     after each, and the planner's calls: ``(inputs, plan)`` of each ``reform.plan``."""
-    from formation_env import reform
+    from formation_env.planning import reform
 
     calls, plan = [], reform.plan
 

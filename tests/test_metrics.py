@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from formation_env import metrics
-from formation_env.metrics import Trajectory
+from formation_env.analysis import metrics
+from formation_env.analysis.metrics import Trajectory
 
 
 def test_settling_index_is_the_first_sample_that_stays_below():

@@ -1,4 +1,4 @@
-"""Planned re-formation (formation_env.reform, control.reform): continuity and bounds of the
+"""Planned re-formation (planning.reform, control.reform): continuity and bounds of the
 planned references over randomly drawn switches, the keys' validation, and the paper's literal
 exchange still giving the Fig. 5 numbers of docs/reproduction.md."""
 
@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from formation_env import formation, reform
-from formation_env.robot import Plant
+from formation_env.core import formation
+from formation_env.core.robot import Plant
+from formation_env.core.simulation import Simulation
+from formation_env.planning import reform
 from formation_env.scenario import load_scenario
-from formation_env.sim import Simulation
 
 PAPER = load_scenario("paper")
 MODEL, NOMINAL, D = PAPER.model, PAPER.model.plant(), PAPER.model.d
@@ -83,7 +84,7 @@ def test_planned_references_keep_the_model_bounds_over_random_switches():
         assert v.max() <= bounds.v_max.max() * 1.01 < 2 * speed
         assert np.degrees(np.abs(refs.pose[..., 2]).max()) <= np.degrees(bounds.max_heading) + 1
         assert np.abs(w).max() <= bounds.max_turn_rate.max() * 1.05
-        from formation_env import control
+        from formation_env.core import control
         torque = control.feedback_linearizing_torque(dv, dw, w, NOMINAL)
         assert np.abs(torque).max() <= bounds.max_torque * 1.05
 
@@ -400,11 +401,11 @@ def test_each_row_is_planned_as_if_alone(monkeypatch):
 
 @pytest.mark.parametrize("threads", [1, 3])
 def test_compiled_and_numpy_planners_give_the_recorded_bits(monkeypatch, threads):
-    """The planner's compiled loops (formation_env/reform_kernels.py: stagger, the choice among
+    """The planner's compiled loops (backends/numba/planner.py: stagger, the choice among
     the candidates, the bisection's speed, turn-rate and torque bounds; rows shared over
     threads) and its numpy form give the recorded plans to the last bit, over plans of every
     tier of the choice (clear, keeping min_clearance only, neither)."""
-    kernels = pytest.importorskip("formation_env.reform_kernels")
+    kernels = pytest.importorskip("formation_env.backends.numba.planner")
     monkeypatch.setattr(kernels.kernels, "threads", lambda: threads)
     cases = list(recorded_plans())
     tiers = np.zeros(3, dtype=int)
@@ -436,7 +437,7 @@ def test_compiled_and_numpy_planners_agree_with_each_other(monkeypatch, threads)
     whatever this machine's numpy gives for the recording's ``1.03 ** k`` and ``arctan2``
     (the recorded outputs are one machine's): the plans, and stagger's delays on their own
     (its early exits, skipped pairs and branch and bound leave work undone, not numbers)."""
-    kernels = pytest.importorskip("formation_env.reform_kernels")
+    kernels = pytest.importorskip("formation_env.backends.numba.planner")
     monkeypatch.setattr(kernels.kernels, "threads", lambda: threads)
     calls = []
     stagger = reform.stagger

@@ -12,8 +12,8 @@ import pytest
 from pettingzoo.test import render_test
 
 import formation_env
-from formation_env import render
-from formation_env.env import env, parallel_env
+from formation_env.analysis import render
+from formation_env.envs.parallel import env, parallel_env
 
 ROOT = Path(__file__).resolve().parents[1]
 RED, GREEN, PINK = (214, 39, 40), (44, 160, 44), (227, 119, 194)  # paper.toml colours

@@ -8,8 +8,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from formation_env.core.simulation import Simulation
 from formation_env.scenario import SCENARIO_DIR, parse_scenario
-from formation_env.sim import Simulation
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

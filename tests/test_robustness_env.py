@@ -40,9 +40,9 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import formation_env
-from formation_env.env import env as aec_env
-from formation_env.env import parallel_env
-from formation_env.vector import BatchedFormationEnv, make_sb3_vec_env
+from formation_env.envs.batched import BatchedFormationEnv, make_sb3_vec_env
+from formation_env.envs.parallel import env as aec_env
+from formation_env.envs.parallel import parallel_env
 from formation_env.wrappers import CentralizedWrapper, LeaderSelectWrapper, ResidualWrapper
 
 ROOT = Path(__file__).resolve().parents[1]

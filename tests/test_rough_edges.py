@@ -101,7 +101,7 @@ def test_a_crashed_episode_is_not_completed():
 def test_video_without_ffmpeg_writes_a_gif_and_says_how_to_get_mp4(tmp_path, monkeypatch,
                                                                     capsys):
     from baselines import scripted
-    from formation_env import plotting
+    from formation_env.analysis import plotting
 
     monkeypatch.setattr(plotting, "mp4_available", lambda: False)
     out = tmp_path / "v"
@@ -128,4 +128,4 @@ def test_benchmarl_integration_without_benchmarl_says_how_to_install():
     if extras.available("benchmarl"):
         pytest.skip("benchmarl is installed here")
     with pytest.raises(ImportError, match="needs BenchMARL .*pip install torch==2.13.0 first"):
-        import formation_env.integrations.benchmarl  # noqa: F401
+        import formation_env.adapters.benchmarl  # noqa: F401

@@ -1,4 +1,4 @@
-"""The control-barrier filter (formation_env.safety, control.safety = "cbf") and
+"""The control-barrier filter (formation_env.core.safety, control.safety = "cbf") and
 SafetyFilterWrapper: the QP's solution, the barrier staying non-negative over whole episodes,
 the compiled twin, the wrapper on the three env kinds."""
 
@@ -7,9 +7,9 @@ import pytest
 from scipy.optimize import linprog, minimize
 
 import formation_env
-from formation_env import safety
+from formation_env.core import safety
+from formation_env.core.simulation import Simulation
 from formation_env.scenario import load_scenario
-from formation_env.sim import Simulation
 from formation_env.wrappers import SafetyFilterWrapper
 
 PAPER = load_scenario("paper")

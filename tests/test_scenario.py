@@ -2,6 +2,7 @@
 
 import copy
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -257,7 +258,7 @@ def test_zones_are_checked_in_the_shape_the_formation_enters_them():
     # In B's own shape the centre would miss B; A's wedge brings it in, and C is then entered
     # in B's shape, 4 m to the left: accepted, and the simulation switches as the check says
     s = parse_scenario(sideways_zone_b(-1.0, 2.0), "ok.toml")
-    from formation_env.sim import Simulation
+    from formation_env.core.simulation import Simulation
 
     sim = Simulation(s, 1)
     sim.reset(seeds=[0])
@@ -269,7 +270,7 @@ def test_zones_are_checked_in_the_shape_the_formation_enters_them():
 
 # --- the docs against the schema -----------------------------------------------------------------
 
-ROOT = SCENARIO_DIR.parent.parent
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def readme_keys() -> dict[str, set[str]]:

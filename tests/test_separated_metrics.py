@@ -1,10 +1,12 @@
-"""The benchmark's figures (formation_env.metrics.separated_metrics) on synthetic traces, the
+"""The benchmark's figures (analysis.metrics.separated_metrics) on synthetic traces, the
 batched rollout, and the classical robust policies."""
 
 import numpy as np
 import pytest
 
-from formation_env import load_scenario, metrics, policies, spec
+from formation_env import load_scenario, policies
+from formation_env.analysis import metrics
+from formation_env.core import spec
 
 DT = 0.5
 

@@ -1,9 +1,10 @@
-"""formation_env.stats (intervals, paired tests, seed sets) and baselines.tune's objective."""
+"""analysis.stats (intervals, paired tests, seed sets) and baselines.tune's objective."""
 
 import numpy as np
 import pytest
 
-from formation_env import load_scenario, policies, stats
+from formation_env import load_scenario, policies
+from formation_env.analysis import stats
 
 
 def test_seed_sets_are_disjoint_and_overlaps_are_refused():
@@ -66,7 +67,7 @@ def test_tuning_objective_and_safety_constraint():
 def test_make_policy_parameters_set_the_policy_gains_not_the_env():
     sc = load_scenario("paper_disturbed")
     pol = policies.make_policy("integral", sc, parameters=dict(k=[4.0, 5.0, 2.0], ki=[3.0, 1.0]))
-    assert policies._scenario_of(pol._source).control.k == (4.0, 5.0, 2.0)
+    assert policies.scenario_of(pol._source).control.k == (4.0, 5.0, 2.0)
     assert sc.control.k == (1.0, 5.0, 2.0) and list(pol.ki) == [3.0, 1.0]
     with pytest.raises(ValueError, match="alpha"):
         policies.make_policy("reference", sc, parameters=dict(alpha=0.3))

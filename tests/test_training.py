@@ -96,7 +96,7 @@ def test_leader_training_and_evaluate(tmp_path, fast_shared_scenario):
 
 def test_steady_training_reward_counts_tracking_only_after_the_steady_delay():
     import formation_env
-    from formation_env import spec
+    from formation_env.core import spec
 
     TrainingReward = train_residual._training_reward_wrapper()
     plain = TrainingReward(formation_env.make_sb3_vec_env("paper_disturbed", 1, seed=0), 3, 3,

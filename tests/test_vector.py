@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import formation_env
-from formation_env.vector import BatchedFormationEnv
+from formation_env.envs.batched import BatchedFormationEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -325,7 +325,7 @@ def test_ppo_smoke_run_with_seed_under_vec_normalize():
 def test_vec_env_pickles_and_continues_identically():
     import pickle
 
-    from formation_env.vector import FormationVecEnv
+    from formation_env.envs.batched import FormationVecEnv
 
     venv = formation_env.make_sb3_vec_env("paper_disturbed", num_envs=2, seed=4)
     venv.reset()

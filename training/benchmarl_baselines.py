@@ -9,7 +9,7 @@
         --out docs/data/benchmarl/reference_six_robots
     python training/benchmarl_baselines.py table docs/data/benchmarl    # docs/results.md's table
 
-``train`` runs a BenchMARL experiment (:mod:`formation_env.integrations.benchmarl`, default
+``train`` runs a BenchMARL experiment (:mod:`formation_env.adapters.benchmarl`, default
 hyper-parameters from BenchMARL's YAML except the frame budget and ``on_policy_n_minibatch_iters``
 , and one torch thread), saves the policy weights (``policy.pt``, loaded with
 ``weights_only=True``) and evaluates the deterministic policy on ``--episodes`` episodes with
@@ -48,7 +48,7 @@ def train(args) -> None:
     from benchmarl.experiment import Experiment
     from benchmarl.models.mlp import MlpConfig
 
-    from formation_env.integrations.benchmarl import FormationTask, experiment_config
+    from formation_env.adapters.benchmarl import FormationTask, experiment_config
 
     torch.set_num_threads(1)
     out = Path(args.out)

@@ -17,15 +17,15 @@ Policies (``policy`` and ``--compare``):
 * a leader model directory (``model.zip``, ``config.json`` from ``train_leader.py``).
 
 For each policy it runs episodes with seeds ``seed, seed + 1, ...`` (default: the held-out set
-of :data:`formation_env.stats.SEEDS`, from 30000) and reports the mean and 95% interval (Student
+of :data:`analysis.stats.SEEDS`, from 30000) and reports the mean and 95% interval (Student
 t over episodes) of: the episode-mean formation error, the mean tracking error, the minimum
 separation between reference points, the collision steps, the return (sum over steps of the
 agents' mean reward).  Controllers run all their episodes at once on the batched env
 (:mod:`baselines.rollout`) and get, in a second table, the benchmark's figures
-(:data:`BENCH_METRICS`, :func:`formation_env.metrics.separated_metrics`: steady tracking,
+(:data:`BENCH_METRICS`, :func:`formation_env.analysis.metrics.separated_metrics`: steady tracking,
 re-formation, safety, effort) as IQM with 95% stratified-bootstrap intervals and a two-sided
 Wilcoxon signed-rank p-value against the first policy on the same seeds
-(:mod:`formation_env.stats`).  For leader choice: ``settle_time``, the episode's mean
+(:mod:`formation_env.analysis.stats`).  For leader choice: ``settle_time``, the episode's mean
 re-formation time over the switches that settled (formation error below the threshold, 0.2 m,
 and staying below until the next zone); ``settled``, the fraction of switches that settled (a
 collision ends an episode unsettled); the median settling time over all switches with the
@@ -51,8 +51,9 @@ if str(ROOT) not in sys.path:
 
 import formation_env  # noqa: E402
 from baselines.rollout import episode_figures, rollout  # noqa: E402
-from formation_env import policies, stats  # noqa: E402
-from formation_env.wrappers.leader import RULES  # noqa: E402
+from formation_env import policies  # noqa: E402
+from formation_env.analysis import stats  # noqa: E402
+from formation_env.envs.leader_choice import RULES  # noqa: E402
 from formation_env.wrappers.residual import ResidualCore, ResidualParallelEnv  # noqa: E402
 from training import checkpoints  # noqa: E402
 
@@ -83,7 +84,7 @@ def load_model(cls, model_dir, **kwargs):
 
 
 CONTROL_BASELINES = tuple(policies.CLASSICAL) + tuple(f"tuned-{p}" for p in policies.CLASSICAL)
-# the benchmark's figures (formation_env.metrics.separated_metrics), for every controller
+# the benchmark's figures (formation_env.analysis.metrics.separated_metrics), for every controller
 BENCH_METRICS = ("steady_formation_rms", "steady_tracking_rms", "reform_settle_time",
                  "reform_peak_error", "reform_overshoot", "min_body_gap", "collided",
                  "rms_torque", "saturated_fraction")
@@ -175,7 +176,7 @@ def make_control_policy(policy, kind, env):
     if kind in CONTROL_BASELINES:
         name = kind.removeprefix("tuned-")
         return policies.make_policy(name, env, tuned=kind.startswith("tuned-"))
-    return ResidualModelPolicy(policy, policies._scenario_of(env))
+    return ResidualModelPolicy(policy, policies.scenario_of(env))
 
 
 # --- running -------------------------------------------------------------------------------------
@@ -365,7 +366,7 @@ def paired_tests(all_rows: dict, keys) -> dict:
 def save_plots(policy, scenario, out: Path, seed: int, max_cycles=None):
     """Trajectory and time-series figures of one episode of a controller policy."""
     from baselines.scripted import record_episode
-    from formation_env import metrics, plotting
+    from formation_env.analysis import metrics, plotting
 
     env = formation_env.parallel_env(scenario, max_cycles=max_cycles)
     kind = kind_of(policy)
@@ -400,7 +401,7 @@ def build_parser():
                    help="scenario (default: the model's, else paper_disturbed / six_robots)")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=stats.SEEDS["held_out"].start,
-                   help="first held-out seed (formation_env.stats.SEEDS)")
+                   help="first held-out seed (formation_env.analysis.stats.SEEDS)")
     p.add_argument("--max-cycles", type=int, default=None)
     p.add_argument("--out", default="runs/evaluate")
     p.add_argument("--plots", action="store_true", help="save figures of the first episode")

@@ -4,7 +4,7 @@ paired mission by mission.
     python training/evaluate_leader.py training/models/leader --missions 200 \\
         --out docs/data/leader_generated
 
-Mission ``k`` is ``formation_env.generate.FAMILIES["generated"].draw(first_seed + k)``
+Mission ``k`` is ``formation_env.scenario.generate.FAMILIES["generated"].draw(first_seed + k)``
 (``--first-seed`` 1,000,000 by default; training draws its missions from 32-bit hashes of
 ``(run seed, mission index)``, see ``MissionFamily.mission_seed``, so the sets are disjoint
 with overwhelming probability).  Every policy runs the same mission from the same start (the
@@ -109,7 +109,7 @@ def main(argv=None):
     p.add_argument("--family", default="generated")
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
-    from formation_env import generate
+    from formation_env.scenario import generate
 
     models = {}
     if args.models:

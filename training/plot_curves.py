@@ -40,7 +40,7 @@ def plot(tb_dir, title, xlabel, out_png, reference=None):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from formation_env import plotting
+    from formation_env.analysis import plotting
 
     steps, values, _ = read_scalars(tb_dir, "rollout/ep_rew_mean")
     fig = Figure(figsize=(7, 3.6), layout="constrained")

@@ -8,7 +8,7 @@ generated missions.
 One step of the env is one leader decision at a zone entry; between decisions the paper's
 controller drives the robots (:class:`formation_env.wrappers.LeaderSelectVecEnv`, ``B =
 --num-envs`` environments in one compiled simulation, as an SB3 ``VecEnv``).  With the default
-``--scenario generated`` (:mod:`formation_env.generate`: 6 robots, 4 zones, 4 tasks) the
+``--scenario generated`` (:mod:`formation_env.scenario.generate`: 6 robots, 4 zones, 4 tasks) the
 environments share a mission until each has ended an episode in it, then all move on to a new
 one.  Invalid choices (robots without the zone's skill) are masked out.  Every
 ``--checkpoint-every`` decisions the model is checkpointed to ``<out-dir>/checkpoints/``

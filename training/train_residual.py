@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from formation_env import spec  # noqa: E402
+from formation_env.core import spec  # noqa: E402
 from training import checkpoints  # noqa: E402
 
 
@@ -54,7 +54,7 @@ class Args:
     scale: float = 0.3  # residual scale, fraction of the torque limit
     features: str = "reference,disturbance,integral"
     # the controller the residual acts on: "scenario" (the scenario's gains), "tuned" (the tuned
-    # reference gains shipped in formation_env/scenarios/tuned/, baselines/tune.py) or
+    # reference gains shipped in formation_env/scenario/files/tuned/, baselines/tune.py) or
     # "tuned-observer" (the tuned disturbance-observer controller: its gains, filter and
     # estimate; needs the disturbance feature)
     base: str = "scenario"
@@ -90,7 +90,7 @@ class Args:
     overwrite: bool = False  # start a new run over the checkpoints of an earlier one
     save_to: str = ""  # copy the final model here too (e.g. training/models/residual)
     eval_episodes: int = 20
-    eval_seed: int = 30_000  # first held-out evaluation seed (formation_env.stats.SEEDS)
+    eval_seed: int = 30_000  # first held-out evaluation seed (formation_env.analysis.stats.SEEDS)
     torch_threads: int = 1
     progress: bool = True
 
@@ -174,7 +174,7 @@ def make_vec_env(args: Args, seed: int):
     scenario = venv.scenario  # with the overrides: the residual's controller must see them
     venv = VecMonitor(venv)  # episode returns (the env's reward) for the logs
     if args.reward in ("tracking", "steady"):
-        from formation_env.metrics import STEADY_AFTER
+        from formation_env.analysis.metrics import STEADY_AFTER
 
         venv = _training_reward_wrapper()(venv, scenario.num_robots, len(scenario.tasks),
                                           args.safe_distance, args.w_sep,

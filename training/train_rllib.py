@@ -29,7 +29,7 @@ rebuilds the algorithm from *this* command line (so a run may resume with more e
 on a cluster) and loads the checkpoint's weights, optimiser and counters with
 ``restore_from_path``.  At the end the deterministic policy and :class:`ReferencePolicy` run
 ``--eval-episodes`` seeded episodes of the plain scenario (no training overrides) in this
-process and the table of :mod:`formation_env.metrics` figures is printed and saved as
+process and the table of :mod:`formation_env.analysis.metrics` figures is printed and saved as
 ``eval.json`` beside the checkpoints.
 """
 
@@ -318,8 +318,8 @@ EVAL_COLUMNS = ("completed", "formation_error", "min_separation", "collisions", 
 
 
 def run_episode(env, policy, seed: int) -> dict:
-    """One seeded episode; figures from the infos through :mod:`formation_env.metrics`."""
-    from formation_env import metrics
+    """One seeded episode; figures from the infos through :mod:`formation_env.analysis.metrics`."""
+    from formation_env.analysis import metrics
 
     names = env.possible_agents
     obs, infos = env.reset(seed=seed)

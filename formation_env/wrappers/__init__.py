@@ -7,7 +7,7 @@
   single-agent Gymnasium env with ``action_masks()``.
 * :class:`CentralizedWrapper` (``centralized.py``): all agents as one Gymnasium env.
 * :class:`SafetyFilterWrapper` (``safety.py``): any policy's actions through the
-  control-barrier filter of ``formation_env.safety``, on a ``ParallelEnv``, a
+  control-barrier filter of ``formation_env.core.safety``, on a ``ParallelEnv``, a
   ``BatchedFormationEnv`` or an SB3 ``VecEnv``, with the interventions in the infos.
 
 Gymnasium ids (registered on ``import formation_env``; entry points are strings, so nothing is
@@ -16,8 +16,8 @@ built until ``gymnasium.make``): ``formation_env/LeaderSelect-v0`` (six_robots),
 (paper_disturbed).  Keyword arguments of ``gymnasium.make`` go to the wrapper.
 """
 
+from formation_env.envs.leader_choice import LeaderSelectVecEnv, LeaderSelectWrapper
 from formation_env.wrappers.centralized import CentralizedWrapper
-from formation_env.wrappers.leader import LeaderSelectVecEnv, LeaderSelectWrapper
 from formation_env.wrappers.residual import FEATURES, ResidualParallelEnv, ResidualWrapper
 from formation_env.wrappers.safety import (
     SafetyFilterBatchedEnv,
@@ -26,7 +26,7 @@ from formation_env.wrappers.safety import (
 )
 
 GYM_ENVS = {
-    "formation_env/LeaderSelect-v0": ("formation_env.wrappers.leader:LeaderSelectWrapper",
+    "formation_env/LeaderSelect-v0": ("formation_env.envs.leader_choice:LeaderSelectWrapper",
                                       {"env": "six_robots"}),
     "formation_env/Centralized-v0": ("formation_env.wrappers.centralized:CentralizedWrapper",
                                      {"env": "paper"}),

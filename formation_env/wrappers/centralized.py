@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env import checks
-from formation_env.env import RENDER_MODES
+from formation_env.envs.parallel import RENDER_MODES
 from formation_env.scenario import Scenario
 
 SHARED_INFO = ("zone", "active_zone", "leader", "min_separation", "collision",
@@ -35,7 +35,7 @@ SHARED_INFO = ("zone", "active_zone", "leader", "min_separation", "collision",
 
 def _make_parallel(env, max_cycles, render_mode, residual, residual_kwargs, overrides):
     if isinstance(env, (str, Path, Scenario)):
-        from formation_env.env import parallel_env
+        from formation_env.envs.parallel import parallel_env
 
         env = parallel_env(env, render_mode=render_mode, max_cycles=max_cycles, **overrides)
         if residual:

@@ -14,7 +14,7 @@ It wraps either
 * a PettingZoo ``ParallelEnv`` of formation_env (``formation_env.parallel_env(...)``): the result
   is a ``ParallelEnv`` (:class:`ResidualParallelEnv`) with the same agents, or
 * a stable-baselines3 ``VecEnv`` whose slots are single robots (``formation_env.make_sb3_vec_env``):
-  the result is a ``VecEnvWrapper`` (:class:`formation_env.wrappers.vec.ResidualVecEnv`); SB3 is
+  the result is a ``VecEnvWrapper`` (:class:`formation_env.adapters.sb3.ResidualVecEnv`); SB3 is
   imported only then.
 
 Observation features (optional, appended to each agent's observation in this order)
@@ -48,9 +48,10 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from formation_env import checks, control, spec
-from formation_env.policies import _scenario_of
-from formation_env.sim import controller_from_observation
+from formation_env import checks
+from formation_env.core import control, spec
+from formation_env.core.simulation import controller_from_observation
+from formation_env.policies import scenario_of
 
 FEATURES = ("reference", "disturbance", "integral")
 FEATURE_BOUNDS = {"reference": 1.0, "disturbance": 2.0, "integral": 5.0}
@@ -188,7 +189,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
     def __init__(self, env, scale=DEFAULT_SCALE, features=FEATURES, disturbance_filter=0.5,
                  integral_leak=5.0, observer_gain=0.0):
         super().__init__(env)
-        self.scenario = _scenario_of(env)
+        self.scenario = scenario_of(env)
         self.core = ResidualCore(self.scenario, len(env.possible_agents), scale, features,
                                  disturbance_filter, integral_leak, observer_gain)
         self._obs = None
@@ -218,7 +219,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
 
     def reset(self, seed=None, options=None):
         obs, infos = self.env.reset(seed=seed, options=options)
-        self.scenario = _scenario_of(self.env)
+        self.scenario = scenario_of(self.env)
         if self.scenario is not self.core.scenario:  # an episode with scenario overrides
             self.core.set_scenario(self.scenario)
         self.core.reset_state()
@@ -240,7 +241,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
 
 class ResidualWrapper(abc.ABC):  # noqa: B024 (abstract only to register virtual subclasses)
     """``ResidualWrapper(env, scale=0.3, features=(...))``: a :class:`ResidualParallelEnv` for a
-    PettingZoo ParallelEnv, a :class:`~formation_env.wrappers.vec.ResidualVecEnv` for an SB3
+    PettingZoo ParallelEnv, a :class:`~formation_env.adapters.sb3.ResidualVecEnv` for an SB3
     VecEnv of robot slots.  See the module docstring.
 
     Both are registered as virtual subclasses, so ``isinstance(w, ResidualWrapper)`` holds for
@@ -248,7 +249,7 @@ class ResidualWrapper(abc.ABC):  # noqa: B024 (abstract only to register virtual
 
     def __new__(cls, env, scale=DEFAULT_SCALE, features=FEATURES, **kwargs):
         if _is_vec_env(env):
-            from formation_env.wrappers.vec import ResidualVecEnv  # imports SB3
+            from formation_env.adapters.sb3 import ResidualVecEnv  # imports SB3
 
             return ResidualVecEnv(env, scale=scale, features=features, **kwargs)
         return ResidualParallelEnv(env, scale=scale, features=features, **kwargs)

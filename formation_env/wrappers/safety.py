@@ -1,9 +1,9 @@
 """``SafetyFilterWrapper``: any policy's actions through the control-barrier filter.
 
 ``SafetyFilterWrapper(env)`` passes every action through
-:func:`formation_env.safety.filter_torque` (a second-order pairwise barrier on the point 0.2 m
+:func:`formation_env.core.safety.filter_torque` (a second-order pairwise barrier on the point 0.2 m
 ahead of each axle, a per-robot QP under the torque limit, a braking fallback where the limit
-leaves no safe torque; see ``formation_env/safety.py``) before the wrapped env steps.  The
+leaves no safe torque; see ``formation_env/core/safety.py``) before the wrapped env steps.  The
 filter reads the simulation's state (every robot's pose and velocity), as Robotarium's barrier
 certificates do: it is a layer between the policy and the robots, not part of the policy.
 
@@ -31,7 +31,8 @@ from __future__ import annotations
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from formation_env import checks, safety
+from formation_env import checks
+from formation_env.core import safety
 
 
 def _filter(sim, actions):

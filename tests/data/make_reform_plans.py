@@ -1,5 +1,5 @@
 """Regenerate ``reform_plans.npz``: the inputs and outputs of ``reform.plan`` as it was before
-its vectorised rewrite (``formation_env/reform.py`` of commit 7ce8c5c, loaded from git), per
+its vectorised rewrite (``planning/reform.py`` of commit 7ce8c5c, loaded from git), per
 row, for the switch cases of seeded runs and random switches (``tests/test_reform.py``'s
 ``recorded_plans`` lists them).  From the repository root::
 
@@ -25,15 +25,19 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks import safety_eval  # noqa: E402
-from formation_env import formation, generate, reform  # noqa: E402
-from formation_env.scenario import load_scenario  # noqa: E402
+from formation_env.core import formation  # noqa: E402
+from formation_env.planning import reform  # noqa: E402
+from formation_env.scenario import (  # noqa: E402
+    generate,
+    load_scenario,  # noqa: E402
+)
 from formation_env.wrappers import LeaderSelectVecEnv  # noqa: E402
 
 BEFORE = "7ce8c5c"
 
 
 def old_planner():
-    source = subprocess.run(["git", "show", f"{BEFORE}:formation_env/reform.py"], cwd=ROOT,
+    source = subprocess.run(["git", "show", f"{BEFORE}:formation_env/planning/reform.py"], cwd=ROOT,
                             check=True, capture_output=True, text=True).stdout
     path = Path(tempfile.mkdtemp()) / "reform_before.py"
     path.write_text(source)

@@ -1,10 +1,10 @@
-"""Compiled loops of the re-formation planner (numba): :func:`formation_env.reform.stagger`,
-the choice among :func:`formation_env.reform.plan`'s candidates and the bisection's curve
+"""Compiled loops of the re-formation planner (numba): :func:`reform.stagger`,
+the choice among :func:`formation_env.planning.reform.plan`'s candidates and the bisection's curve
 (``reform._curve``) and bounds (``reform._feasible``), the same bits as their numpy forms
 (``tests/test_reform.py`` replays the recorded plans through both).
 
 Nothing here is a formula: a robot's reference point and axle midpoint are
-:func:`formation_env.reform._point` and the bisection's curve ``reform._axis_curve`` (the
+:func:`formation_env.planning.reform._point` and the bisection's curve ``reform._axis_curve`` (the
 ``ops.elementwise`` formulas the numpy forms evaluate on arrays), the points between them are
 ``c0 + f (point - c0)`` for ``f`` in :data:`reform.SEGMENT`, distances are compared squared
 (``0 + dx^2 + dy^2``, the numpy forms' order) and the square root comes after the least (sqrt
@@ -37,7 +37,9 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from formation_env import control, formation, kernels, ops, reform
+from formation_env.backends.numba import step as kernels
+from formation_env.core import control, formation, ops
+from formation_env.planning import reform
 
 _point, _axis_curve = reform._point, reform._axis_curve
 
@@ -170,7 +172,7 @@ def _make(digest):
     @numba.njit(cache=True, nogil=True)
     def stagger(rows, start, target, windows, move, base, turn, turning, d, clearance, samples,
                 delays, segment, order, delay):
-        """:func:`formation_env.reform.stagger` of rows ``rows`` into ``delay (R, N)`` (zeros
+        """:func:`reform.stagger` of rows ``rows`` into ``delay (R, N)`` (zeros
         given)."""
         assert digest  # the sources' digest: in the closure, so in numba's cache key
         R, n = move.shape

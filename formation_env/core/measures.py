@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env.ops import elementwise, select, sqrt
+from formation_env.core.ops import elementwise, select, sqrt
 
 
 class RewardWeights(NamedTuple):

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env.ops import elementwise, select, sqrt
+from formation_env.core.ops import elementwise, select, sqrt
 
 SHAPES = ("line_abreast", "column", "wedge", "diamond", "custom")
 MIN_SPEED = 1e-6  # m/s: floor for the curve speed when reading a heading off it

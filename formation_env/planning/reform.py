@@ -24,7 +24,7 @@ sources and the lower bounds; in short:
 Pure batched functions, each row of a batch planned on its own (the same bits alone or in any
 batch: ``tests/test_reform.py`` replays plans recorded from the first, unbatched version), so
 :func:`plan` keeps the plans of recent distinct rows.  With numba (the ``fast`` extra) the
-planner's loops are compiled (:mod:`formation_env.reform_kernels`: :func:`stagger`, the choice
+planner's loops are compiled (``backends/numba/planner.py``: :func:`stagger`, the choice
 among the candidates, and the bisection's curve and bounds, whose heading numpy's ``arctan2``
 decides where the compiled angle is within :data:`HEADING_MARGIN` of the bound) and compute a
 separation only as far as the choice needs it; the per-element reference point :func:`_point`
@@ -42,7 +42,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env import control, formation, ops, zones
+from formation_env.core import control, formation, ops, zones
 
 REFORMS = ("exchange", "blend", "planned")
 LONGITUDINAL, LATERAL = 0, 1
@@ -106,7 +106,7 @@ def bounds_from_model(speed, model, slot_speed=None, torque_share=0.3, min_speed
       reference's accelerations), so that the feedback and the safety filter keep the rest;
     * clearance: the body diameter ``2 body_radius`` plus ``clearance_margin`` (1.8 m for the
       paper's robots: the barrier filter's 1.6 m between the points 0.2 m ahead of the axles,
-      :func:`formation_env.safety.barrier_from_model`, plus 0.2 m so that it need not act).
+      :func:`formation_env.core.safety.barrier_from_model`, plus 0.2 m so that it need not act).
     """
     speed = np.asarray(speed, dtype=float)[..., None]  # per environment, against (..., N)
     slot_speed = speed if slot_speed is None else np.asarray(slot_speed, dtype=float)
@@ -384,7 +384,7 @@ HEADING_MARGIN = 1e-9  # rad: compiled headings this near the bound are numpy's 
 
 
 def _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal):
-    """:func:`_feasible` with its bounds compiled (:mod:`formation_env.reform_kernels`, each
+    """:func:`_feasible` with its bounds compiled (:mod:`formation_env.backends.numba.planner`, each
     move until a bound fails), the heading's numpy ``arctan2`` where the compiled angle is
     within 1e-9 rad of the bound: the same booleans."""
     G, U = rigid.shape[:2]
@@ -731,7 +731,7 @@ def _coarse_first(samples):
 
 
 def _choose(start, target, windows, duration, total, base, bounds, d, turn):
-    """The compiled form of :func:`_plan`'s choice (:mod:`formation_env.reform_kernels`): the
+    """The compiled form of :func:`_plan`'s choice (:mod:`.backends.numba.planner`): the
     chosen candidates ``(E,)`` and their separations, the same numbers as :func:`_best` of
     every candidate's :func:`_separation`, or None where the loops do not apply (non-finite
     inputs)."""
@@ -755,7 +755,7 @@ def _choose(start, target, windows, duration, total, base, bounds, d, turn):
 
 
 try:  # the compiled loops of stagger and of the choice (numba, the ``fast`` extra)
-    from formation_env import reform_kernels as _kernels
+    from formation_env.backends.numba import planner as _kernels
 except ModuleNotFoundError as exc:
     if exc.name.partition(".")[0] not in ("numba", "llvmlite"):
         raise

@@ -38,7 +38,7 @@ import numpy as np
 from llvmlite import ir
 from numba.extending import intrinsic
 
-from formation_env import control, formation, measures, ops, robot, spec, zones
+from formation_env.core import control, formation, measures, ops, robot, spec, zones
 
 # compiled into the drivers, never cached on their own (their cache would not see the formulas);
 # the per-chunk functions inlined, as their calls with many arrays cost reference counts

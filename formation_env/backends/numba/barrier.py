@@ -1,6 +1,6 @@
 """The barrier filter of ``safety.py`` compiled (numba): one loop over environments and robots.
 
-:func:`formation_env.safety.filter_torque` defines the numbers; this is its accelerator, used
+:func:`formation_env.core.safety.filter_torque` defines the numbers; this is its accelerator, used
 when numba is installed (the ``fast`` extra) and the batch is large enough to pay for it.  The
 same equations in the same order, per robot: the pair barriers, the ``K`` most critical
 neighbours, the closed-form 2-D QP by its KKT candidates, the least-violation fallback by
@@ -22,7 +22,7 @@ ITERATIONS = 16  # bisection steps of the least-violation fallback (safety.py: t
 
 @_jit
 def _pair(dpx, dpy, dvx, dvy, distance, braking, gain):
-    """``h`` and ``b`` of :func:`formation_env.safety.pair_barrier` for one pair."""
+    """``h`` and ``b`` of :func:`formation_env.core.safety.pair_barrier` for one pair."""
     r = math.sqrt(dpx * dpx + dpy * dpy)
     safe_r = max(r, 1e-9)
     rdot = (dpx * dvx + dpy * dvy) / safe_r
@@ -46,7 +46,7 @@ def _inside(G, g, m, x, y):
 
 @_jit
 def _qp(ax, ay, G, g, m, violated):
-    """:func:`formation_env.safety.solve_qp_2d` for one robot: rows ``G[:m]``, bounds
+    """:func:`formation_env.core.safety.solve_qp_2d` for one robot: rows ``G[:m]``, bounds
     ``g[:m]``, scratch ``violated (>= m,)``; returns ``(x, y, feasible)``.  Only candidates on
     a line the nominal point violates are tried: at the minimiser ``a - x`` lies in the cone of
     the active rows, so if ``a`` kept all of them it would be ``x`` itself."""
@@ -87,7 +87,7 @@ def _qp(ax, ay, G, g, m, violated):
 def filter_torque(state, torque, mbar_v, mbar_w, coriolis, wheel_radius, half_axle,
                   torque_limit, d, lookahead, distance, braking, gain, neighbours,
                   max_speed, max_turn_rate, limit_gain, disturbance, has_disturbance):
-    """Compiled :func:`formation_env.safety.filter_torque`: returns the safe torques
+    """Compiled :func:`formation_env.core.safety.filter_torque`: returns the safe torques
     ``(B, N, 2)``, ``correction (B, N)``, ``infeasible (B, N)`` and ``h_min (B,)``."""
     B, N = state.shape[0], state.shape[1]
     out = np.empty((B, N, 2))

@@ -2,7 +2,7 @@
 path, gains, the model variant, disturbances, timing and reward weights.
 
 Scenarios are TOML (or YAML, with PyYAML installed) files; the built-in ones live in
-``formation_env/scenarios/``.  :func:`load_scenario` reads a built-in name, a path or a
+``formation_env/scenario/files/``.  :func:`load_scenario` reads a built-in name, a path or a
 :class:`Scenario`, applies keyword overrides (see its docstring for the merge rule), and checks
 every field: an error is a ``ValueError`` naming the file and the key path, e.g.
 ``paper.toml: zones[1].width: must be > 0, got -2.0``.
@@ -43,13 +43,13 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_env import formation, zones
-from formation_env.control import Gains
-from formation_env.reform import REFORMS
-from formation_env.robot import COULOMB_SMOOTHING, make_plant
-from formation_env.safety import SAFETY_MODES
+from formation_env.core import formation, zones
+from formation_env.core.control import Gains
+from formation_env.core.robot import COULOMB_SMOOTHING, make_plant
+from formation_env.core.safety import SAFETY_MODES
+from formation_env.planning.reform import REFORMS
 
-SCENARIO_DIR = Path(__file__).parent / "scenarios"
+SCENARIO_DIR = Path(__file__).parent / "files"
 VARIANTS = ("corrected", "paper")
 PATH_TYPES = ("line", "circle", "lemniscate", "waypoints")
 
@@ -897,7 +897,7 @@ REFERENCE_COMMAND = ("python -c 'import formation_env.scenario as s; "
 def reference() -> str:
     """The reference of every key, as Markdown (``docs/scenario-keys.md``)."""
     lines = ["# Scenario keys", "",
-             "Generated from the schema in `formation_env/scenario.py` by", "",
+             "Generated from the schema in `formation_env/scenario/schema.py` by", "",
              f"    {REFERENCE_COMMAND}", "",
              "(tests/test_scenario.py checks that it is current).", ""]
     for name, cls in schema_tables().items():

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from formation_env.ops import elementwise, sequential_sum
+from formation_env.core.ops import elementwise, sequential_sum
 
 NO_ZONE = -1
 LEADER_RULES = ("specialist", "nearest_capable", "min_travel", "min_reform_time")

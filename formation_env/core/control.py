@@ -16,8 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env.ops import elementwise, select, sequential_sum, sqrt
-from formation_env.robot import Plant
+from formation_env.core.ops import elementwise, select, sequential_sum, sqrt
+from formation_env.core.robot import Plant
 
 COINCIDENT = 1e-9  # m: closer than this, two reference points count as one (no direction)
 

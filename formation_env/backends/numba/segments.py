@@ -11,7 +11,7 @@ environments that entered a zone: it evaluates their entering step after the swi
 their statistics and stops (a decision, or the episode's end).
 
 Nothing here is a formula: the step is kernels.py's, the offsets of planned re-formations are
-:func:`formation_env.reform.planned_axis` (its inputs gathered by :func:`planned_inputs`:
+:func:`formation_env.planning.reform.planned_axis` (its inputs gathered by :func:`planned_inputs`:
 the one place this module depends on the plans), and
 the statistics are the ones the Python loop of ``wrappers/leader.py`` keeps (its docstring),
 written here in the same order of operations.  Environments are independent, so each runs its
@@ -35,7 +35,9 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from formation_env import formation, kernels, reform
+from formation_env.backends.numba import step as kernels
+from formation_env.core import formation
+from formation_env.planning import reform
 
 # statuses of an environment after drive()
 IDLE, ENTERED, ENDED, DECISION = 0, 1, 2, 3

@@ -18,7 +18,7 @@ run on each agent's observation with the scenario's gains and *nominal* plant.  
 normalised by ``torque_limit`` and clipped to [-1, 1], reproduce the simulation's built-in
 controller (``Simulation.reference_torques``) up to the float32 rounding of the observations.
 With ``control.safety = "cbf"`` the torques then pass the barrier filter
-(:mod:`formation_env.safety`), which reads every robot's state from the env the policy was
+(:mod:`formation_env.core.safety`), which reads every robot's state from the env the policy was
 built from: that policy needs the env, not just a scenario.
 """
 
@@ -29,12 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-from formation_env import control, spec
+from formation_env.core import control, spec
+from formation_env.core.simulation import controller_from_observation
 from formation_env.scenario import Scenario, load_scenario
-from formation_env.sim import controller_from_observation
 
 
-def _scenario_of(source) -> Scenario:
+def scenario_of(source) -> Scenario:
     """The scenario behind an env (any wrapper with ``.unwrapped``), a ``Simulation``, a
     ``Scenario`` or a scenario name/path."""
     if isinstance(source, Scenario):
@@ -65,7 +65,7 @@ class ReferencePolicy:
     """
 
     def __init__(self, env, backend="numpy"):
-        from formation_env.sim import choose_backend
+        from formation_env.core.simulation import choose_backend
 
         self._source = env
         self._cached = None  # (scenario, parameters) of the last scenario seen
@@ -74,7 +74,7 @@ class ReferencePolicy:
         self.backend = choose_backend(backend)
 
     def _params(self):
-        scenario = _scenario_of(self._source)
+        scenario = scenario_of(self._source)
         if self._cached is None or self._cached[0] is not scenario:
             num_tasks = len(scenario.tasks)
             params = dict(num_robots=scenario.num_robots, num_tasks=num_tasks,
@@ -91,7 +91,7 @@ class ReferencePolicy:
             raise ValueError(f"obs: expected observations of length {size} in the last axis, "
                              f"got shape {obs.shape}")
         if self.backend == "numba" and self._cached[0].control.safety != "cbf":
-            from formation_env import kernels  # (the barrier filter runs on the numpy path)
+            from formation_env.backends.numba import step as kernels
 
             p, g = params["nominal"], params["gains"]
             flat = np.ascontiguousarray(obs.reshape(-1, size))
@@ -113,7 +113,7 @@ class ReferencePolicy:
 
     def _filtered(self, torque):
         """``control.safety = "cbf"``: the torques through the barrier filter, which needs every
-        robot's state (:meth:`formation_env.sim.Simulation.safety_filter`): the env's."""
+        robot's state (:meth:`formation_env.Simulation.safety_filter`): the env's."""
         base = getattr(self._source, "unwrapped", self._source)
         sim = getattr(base, "sim", base)
         state = getattr(sim, "state", None)
@@ -191,7 +191,7 @@ class DisturbanceObserverPolicy(_StatefulPolicy):
             raise ValueError(f"obs: expected observations (..., N, {size}), got {obs.shape}")
         st = self._ensure(obs.shape, estimate=2, vel=2, applied=2)
         vel = obs[..., spec.VELOCITY]
-        dt = _scenario_of(self._source).dt
+        dt = scenario_of(self._source).dt
         acc = (vel - st["vel"]) / dt
         needed = control.feedback_linearizing_torque(acc[..., 0], acc[..., 1], st["vel"][..., 1],
                                                      params["nominal"]) / torque_limit
@@ -248,7 +248,7 @@ class IntegralPolicy(_StatefulPolicy):
         if obs.ndim < 2 or obs.shape[-1] != size:
             raise ValueError(f"obs: expected observations (..., N, {size}), got {obs.shape}")
         st = self._ensure(obs.shape, z=2, saturated=2)
-        nominal, dt = params["nominal"], _scenario_of(self._source).dt
+        nominal, dt = params["nominal"], scenario_of(self._source).dt
         err = self.velocity_error(obs, params)
         # conditional integration: not while last step's torque saturated along the error
         push = np.sign(err) * st["saturated"] > 0
@@ -276,13 +276,13 @@ CLASSICAL = {"reference": ReferencePolicy, "observer": DisturbanceObserverPolicy
              "integral": IntegralPolicy}
 GAIN_KEYS = ("k", "K", "repulsion_gain")  # the [control] keys a tuned table may set
 EXTRA_KEYS = {"reference": (), "observer": ("alpha",), "integral": ("ki",)}
-TUNED_DIR = Path(__file__).parent / "scenarios" / "tuned"
+TUNED_DIR = Path(__file__).parents[1] / "scenario" / "files" / "tuned"
 
 
 def tuned_parameters(scenario) -> dict:
     """The tuned-gains tables of a scenario (``scenarios/tuned/<name>.toml``, written by
     ``python -m baselines.tune``): ``{policy: {key: value}}``, empty if none ships."""
-    name = _scenario_of(scenario).name
+    name = scenario_of(scenario).name
     path = TUNED_DIR / f"{name}.toml"
     if not path.exists():
         return {}
@@ -306,7 +306,7 @@ def make_policy(name: str, env, tuned: bool = False, parameters: Mapping | None 
         table = tuned_parameters(env)
         if name not in table:
             raise ValueError(f"tuned: no tuned gains for {name!r} on scenario "
-                             f"{_scenario_of(env).name!r} (run python -m baselines.tune)")
+                             f"{scenario_of(env).name!r} (run python -m baselines.tune)")
         parameters = table[name]
     if not parameters:
         return CLASSICAL[name](env)
@@ -316,7 +316,7 @@ def make_policy(name: str, env, tuned: bool = False, parameters: Mapping | None 
         raise ValueError(f"parameters: unknown keys {unknown} for {name!r}; allowed: "
                          f"{list(allowed)}")
     gains = {k: parameters[k] for k in GAIN_KEYS if k in parameters}
-    scenario = _scenario_of(env)
+    scenario = scenario_of(env)
     source = load_scenario(scenario, control=gains) if gains else scenario
     return CLASSICAL[name](source, **{k: parameters[k] for k in EXTRA_KEYS[name]
                                      if k in parameters})

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env.ops import clip, cos, elementwise, mod, sin, sqrt
+from formation_env.core.ops import clip, cos, elementwise, mod, sin, sqrt
 
 STATE_DIM = 5  # x, y, theta, v, omega
 COULOMB_SMOOTHING = 1e-2  # m/s: the speed scale of the smoothed Coulomb sign (smooth_sign)

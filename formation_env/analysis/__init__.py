@@ -1,0 +1,1 @@
+"""Episode metrics, statistics, plots and rendering."""

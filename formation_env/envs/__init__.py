@@ -1,0 +1,1 @@
+"""The environments: PettingZoo Parallel/AEC, the batched env, and the leader-choice env."""
