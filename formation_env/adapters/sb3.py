@@ -40,7 +40,7 @@ class ResidualVecEnv(VecEnvWrapper):
                  disturbance_filter=0.5, integral_leak=5.0, observer_gain=0.0):
         self.scenario = scenario_of(scenario) if scenario is not None else _scenario_of_vec(venv)
         self.core = ResidualCore(self.scenario, venv.num_envs, scale, features,
-                                 disturbance_filter, integral_leak, observer_gain)
+                                 disturbance_filter, integral_leak, observer_gain, venv)
         base = venv.observation_space
         low, high = self.core.observation_bounds(base.low, base.high)
         super().__init__(venv, observation_space=spaces.Box(low, high, dtype=np.float32),
@@ -72,7 +72,7 @@ class ResidualVecEnv(VecEnvWrapper):
         current = obs.copy()
         for i in done:
             current[i] = infos[i]["terminal_observation"]
-        aug = self.core.observe(current, update=True)
+        aug = self.core.observe(current, update=True, stale=done)
         if done.size:
             self.core.reset_state(done)
             fresh = self.core.observe(obs, update=False)

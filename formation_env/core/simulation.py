@@ -236,15 +236,23 @@ class Simulation:
         self.np_random = [None] * B
         self._plant_terms = dict(friction_on=False, coriolis_on=bool(self.plant.coriolis.any()))
         ctl = s.control
-        # transition() steps in one compiled pass (switches and restarts included) under these
-        # rules; otherwise the batched env calls step, evaluate, episode_end and reset
-        self.fused = (self.backend == "numba" and ctl.reform == "exchange"
-                      and ctl.leader_rule == "specialist" and ctl.slot_assignment == "exchange"
-                      and not self.observe_disturbance)
+        # the rules transition()'s one compiled pass covers (switches and restarts included)
+        self._fusable = (ctl.reform == "exchange" and ctl.leader_rule == "specialist"
+                         and ctl.slot_assignment == "exchange")
         self._restart = None  # the arrays of an environment just reset, see restart_template
         self._rng_states = {}  # the generators' state addresses, see _rng_table
         self._no_rngs = np.zeros(B, dtype=np.uintp)  # transition without compiled draws
         self._drawn = np.empty((B, DISTURBANCE_DRAWS * N))  # transition's compiled draws
+
+    @property
+    def fused(self) -> bool:
+        """Whether :meth:`transition` steps in one compiled pass: the numba backend, the rules
+        it covers (``reform`` and ``slot_assignment`` "exchange", ``leader_rule``
+        "specialist") and no disturbance observer (the compiled pass does not update
+        ``disturbance_estimate``).  Derived at every call, as a wrapper may turn
+        ``observe_disturbance`` on after construction (``SafetyFilterWrapper`` does);
+        otherwise the batched env calls step, evaluate, episode_end and reset."""
+        return self.backend == "numba" and self._fusable and not self.observe_disturbance
 
     @property
     def np_random(self) -> Generators:
@@ -270,7 +278,6 @@ class Simulation:
         self._drawn = np.empty((self.num_envs, DISTURBANCE_DRAWS * self.num_robots))
         if self.backend == "numba" and kernels is None:  # unpickled where numba is missing
             self.backend = "numpy"
-            self.fused = False
 
     # --- reset -----------------------------------------------------------------------------------
 
@@ -405,7 +412,8 @@ class Simulation:
                 bits = getattr(g, "bit_generator", None)
                 if type(bits) is np.random.PCG64 and count[id(g)] == 1:
                     addresses[b], pcg = bits.ctypes.state_address, bits
-            compiled = kernels is not None and not kernels.numba.config.DISABLE_JIT
+            compiled = (self.backend == "numba" and kernels is not None
+                        and not kernels.numba.config.DISABLE_JIT)
             table = ((addresses, kernels.next_double_address(pcg), bool(addresses.all()))
                      if compiled and pcg is not None else None)
             # the list and its generators kept: their states stay where the addresses point
@@ -518,7 +526,7 @@ class Simulation:
         _, first, which = np.unique(key, axis=0, return_index=True, return_inverse=True)
         bounds = reform.bounds_from_model(speed[first], self.scenario.model, slot_speed[first])
         plan = reform.plan(start[first], target[first], base[first], bounds, self.nominal,
-                           self.d, turn[first])
+                           self.d, turn[first], compiled=self.backend == "numba")
         duration, windows = plan.duration[which.ravel()], plan.windows[which.ravel()]
         # wait for a prior plan still under way: shift every moving robot's windows
         _, _, prior, _, switched = self.prior_plan
@@ -671,11 +679,11 @@ class Simulation:
     def safety_filter(self, torque, ids=slice(None)) -> safety.Filtered:
         """The barrier filter (:func:`formation_env.core.safety.filter_torque`) of wheel torques
         ``(B, N, 2)`` [N m] for the current state of environments ``ids``."""
-        # compiled whenever numba is installed, whatever the backend: both backends then give
-        # the same bits (the compiled filter agrees with the numpy one to 1e-9, not bitwise)
+        # compiled on the numba backend only (the compiled filter agrees with numpy's to
+        # 1e-9, not bitwise: tests/test_backends.py)
         return safety.filter_torque(self.state[ids], torque, self.nominal, self.torque_limit,
                                     self.d, self.barrier, self.disturbance_estimate[ids],
-                                    compiled=True)
+                                    compiled=self.backend == "numba")
 
     def observations(self, snap: Snapshot | None = None):
         """The envs' observations: :meth:`observe` as float32, clipped into

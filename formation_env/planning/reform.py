@@ -351,16 +351,17 @@ def _reference_points(start, target, windows, T, base, d, tau, turn=None):
     return np.stack([px, py], -1), np.stack([cx, cy], -1)
 
 
-def _feasible(rigid, frame, rates, T, bounds, nominal):
+def _feasible(rigid, frame, rates, T, bounds, nominal, compiled=True):
     """Whether the references of durations ``T (U, 1)`` (``U`` robot moves, each a row of one)
     keep every bound at every grid instant (the heading against the frame's own direction of
     motion there, ``frame``): ``(U, 1)``.  ``rigid, frame`` and the duration-free ``rates =
     (s1 gap, s2 gap, s3 gap)`` over ``(G, U, 1)`` (:func:`_curve`); ``bounds`` with per-move
     fields ``(U, 1)``.  The cheap bounds are checked first, the heading only where they hold
-    (the same booleans as all at once)."""
+    (the same booleans as all at once).  ``compiled``: the compiled bounds where numba is
+    installed (the same booleans)."""
     Tn = np.maximum(T, 1e-9)[..., None]
     g1, g2, g3 = rates
-    if _kernels is not None and all(np.ndim(x) == 0 for x in (
+    if compiled and _kernels is not None and all(np.ndim(x) == 0 for x in (
             bounds.max_heading, bounds.max_torque, nominal.mbar_v, nominal.mbar_w, nominal.coriolis,
             nominal.wheel_radius, nominal.half_axle)):
         return _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal)
@@ -433,7 +434,8 @@ DELAYS = np.array([0.0, 0.125, 0.25, 0.375, 0.5, 0.75, 1.0])  # fractions of the
 _STAGGER_CHUNK = 360  # robots x rows per batch of stagger's arrays (some 10 MB)
 
 
-def stagger(start, target, windows, move, base, d, clearance, turn=None, samples=97):
+def stagger(start, target, windows, move, base, d, clearance, turn=None, samples=97,
+            compiled=True):
     """Prioritised planning in time (Erdmann and Lozano-Perez 1987; velocity tuning as in
     Kant and Zucker 1986): the moves of durations ``move`` keep their paths and profiles, and
     each robot, the longest move first, starts after the least delay of :data:`DELAYS`
@@ -443,13 +445,14 @@ def stagger(start, target, windows, move, base, d, clearance, turn=None, samples
     ``start, target, base (R, N, 2)``, ``windows (R, N, 2, 2)``, ``move (R, N)``, ``turn
     (R,)`` or None.  Returns each robot's delay ``(R, N)``.  Every row's numbers are those of
     the row alone (elementwise formulas and exact reductions; the square root after the least
-    square, sqrt being monotone)."""
+    square, sqrt being monotone).  ``compiled``: the compiled loops where numba is installed
+    (the same bits)."""
     R, n = move.shape
     delay = np.zeros((R, n))
     turns = np.zeros(R) if turn is None else np.asarray(turn, dtype=float)
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (start, target, windows, move,
                                                               base, turns)]
-    if _kernels is not None and all(np.isfinite(a).all() for a in arrays):
+    if compiled and _kernels is not None and all(np.isfinite(a).all() for a in arrays):
         _kernels.run(_kernels._stagger, R, *arrays, turn is not None, float(d),
                      float(clearance), int(samples), DELAYS, np.array(SEGMENT),
                      _coarse_first(samples), delay)
@@ -565,7 +568,7 @@ def clear_memo():
     _memo.clear()
 
 
-def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
+def plan(start, target, base, bounds: Bounds, nominal, d, turn=None, compiled=True) -> Plan:
     """Plan the transitions from offsets ``start`` to ``target`` ``(E, N, 2)`` for formations
     whose frame moves at ``base (E, N, 2)`` [m/s] (``(V, 0)``) and turns at ``turn (E,)``
     [rad/s] (None: a straight path): for each timing of :data:`PATTERNS` and
@@ -576,13 +579,16 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
 
     Each row is planned on its own (its plan does not depend on the other rows), so the plans
     of the last :data:`MEMO_SIZE` distinct rows are kept, keyed on the exact bytes of every
-    input of the row, and a row seen before is not planned again (the same numbers)."""
+    input of the row, and a row seen before is not planned again (the same numbers).
+
+    ``compiled``: run the compiled loops (``backends/numba/planner.py``, the same bits) where
+    numba is installed; False: numpy only (the numpy backend's)."""
     start, target = np.asarray(start, float), np.asarray(target, float)
     base = np.asarray(base, float)
     E, N = start.shape[:2]
     scalars = (bounds.max_heading, bounds.max_torque, bounds.clearance, bounds.min_clearance)
     if any(np.ndim(x) for x in scalars):  # per-row clearances: rows would depend on others
-        return _plan(start, target, base, bounds, nominal, d, turn)
+        return _plan(start, target, base, bounds, nominal, d, turn, compiled)
     row = [start, target, np.broadcast_to(base, (E, N, 2))]
     row += [np.broadcast_to(np.asarray(f, float), (E, N))
             for f in (bounds.v_min, bounds.v_max, bounds.max_turn_rate)]
@@ -603,18 +609,18 @@ def plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
             fields[q] = np.broadcast_to(np.asarray(fields[q], float), (E, N))[sub]
         part = _plan(start[sub], target[sub], np.broadcast_to(base, (E, N, 2))[sub],
                      Bounds(*fields), nominal, d,
-                     None if turn is None else np.broadcast_to(turn, (E,))[sub])
+                     None if turn is None else np.broadcast_to(turn, (E,))[sub], compiled)
         for q, e in enumerate(new):
             found[keys[e]] = _memo[keys[e]] = tuple(np.array(a[q]) for a in part)
         while len(_memo) > MEMO_SIZE:
             _memo.popitem(last=False)
     if not E:
-        return _plan(start, target, base, bounds, nominal, d, turn)
+        return _plan(start, target, base, bounds, nominal, d, turn, compiled)
     rows = [found[k] for k in keys]
     return Plan(*(np.stack([r[q] for r in rows]) for q in range(4)))
 
 
-def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
+def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None, compiled=True) -> Plan:
     """:func:`plan` without the memo."""
     E, N = start.shape[:2]
     speed = np.sqrt((base ** 2).sum(-1))  # (E, N)
@@ -646,13 +652,15 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
         per = Bounds(col[3][..., 0], col[4][..., 0], bounds.max_heading, col[5][..., 0],
                      bounds.max_torque, bounds.clearance, bounds.min_clearance)
         rigid, rates = _curve_of_moves(col[0], col[1], timing.reshape(P * M, 1, 2, 2)[first],
-                                       col[2], None if turn is None else col[6][:, 0, 0])
+                                       col[2], None if turn is None else col[6][:, 0, 0],
+                                       compiled)
         frame = np.arctan2(rigid[..., 1], rigid[..., 0])  # (G, U, 1)
         lo = np.full((len(first), 1), -1)  # infeasible (or below the grid)
         hi = np.full((len(first), 1), len(DURATIONS) - 1)  # feasible, or the longest duration
         while (hi - lo > 1).any():
             mid = (lo + hi) // 2
-            ok = _feasible(rigid, frame, rates, DURATIONS[np.maximum(mid, 0)], per, nominal)
+            ok = _feasible(rigid, frame, rates, DURATIONS[np.maximum(mid, 0)], per, nominal,
+                           compiled)
             search = hi - lo > 1
             hi = np.where(search & ok, mid, hi)
             lo = np.where(search & ~ok, mid, lo)
@@ -664,7 +672,8 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     e = np.repeat(np.arange(E)[None], P, 0).ravel()
     delay = stagger(start[e], target[e], windows.reshape(P * E, N, 2, 2),
                           own.reshape(P * E, N), np.broadcast_to(base, (E, N, 2))[e], d,
-                          clearance, None if turn is None else np.asarray(turn, float)[e])
+                          clearance, None if turn is None else np.asarray(turn, float)[e],
+                          compiled=compiled)
     delay = delay.reshape(P, E, N)
     staggered = np.where(moves, own + delay, 0.0)
     lag = np.where(moves, delay / np.maximum(staggered, 1e-12), 0.0)[..., None, None]
@@ -673,7 +682,7 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     windows = np.concatenate([windows, windows, lag + scale * windows])
     total = duration.max(-1)  # (3P, E)
     chosen = _choose(start, target, windows, duration, total, np.broadcast_to(base, (E, N, 2)),
-                     bounds, d, turn)
+                     bounds, d, turn, compiled)
     if chosen is not None:
         best, separation = chosen
         e = np.arange(E)
@@ -689,7 +698,7 @@ def _plan(start, target, base, bounds: Bounds, nominal, d, turn=None) -> Plan:
     return Plan(duration[best, e], windows[best, e], separation[best, e], best)
 
 
-def _curve_of_moves(start, target, windows, base, turn):
+def _curve_of_moves(start, target, windows, base, turn, compiled=True):
     """:func:`_curve`'s ``rigid`` and rates ``(G, U, 1, 2)`` over :data:`GRID` for ``U`` moves
     (``start, target, base (U, 1, 2)``, ``windows (U, 1, 2, 2)``, ``turn (U,)`` or None),
     compiled (``reform_kernels.curve``, the same bits) where the loops apply."""
@@ -697,7 +706,8 @@ def _curve_of_moves(start, target, windows, base, turn):
     turns = np.zeros(U) if turn is None else np.asarray(turn, dtype=float)
     arrays = [np.ascontiguousarray(a, dtype=float).reshape(U, -1)
               for a in (start, target, windows, base)]
-    if _kernels is None or not all(np.isfinite(a).all() for a in (*arrays, turns)):
+    if not compiled or _kernels is None or not all(
+            np.isfinite(a).all() for a in (*arrays, turns)):
         _, rigid, rates = _curve(start, target, windows, GRID[:, None, None], base, turn)
         return rigid, rates
     out = [np.empty((len(GRID), U, 1, 2)) for _ in range(4)]
@@ -730,7 +740,7 @@ def _coarse_first(samples):
     return np.array(order, dtype=np.int64)
 
 
-def _choose(start, target, windows, duration, total, base, bounds, d, turn):
+def _choose(start, target, windows, duration, total, base, bounds, d, turn, compiled=True):
     """The compiled form of :func:`_plan`'s choice (:mod:`.backends.numba.planner`): the
     chosen candidates ``(E,)`` and their separations, the same numbers as :func:`_best` of
     every candidate's :func:`_separation`, or None where the loops do not apply (non-finite
@@ -739,7 +749,7 @@ def _choose(start, target, windows, duration, total, base, bounds, d, turn):
     turns = np.zeros(E) if turn is None else np.asarray(turn, dtype=float)
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (start, target, windows, duration,
                                                               total, base, turns)]
-    if _kernels is None or not all(np.isfinite(a).all() for a in arrays):
+    if not compiled or _kernels is None or not all(np.isfinite(a).all() for a in arrays):
         return None
     clearance = np.broadcast_to(np.asarray(bounds.clearance, dtype=float), (E,))
     least = np.broadcast_to(np.asarray(bounds.min_clearance, dtype=float), (E,))

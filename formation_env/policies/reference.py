@@ -51,6 +51,23 @@ def scenario_of(source) -> Scenario:
     return scenario
 
 
+def barrier_filtered(source, torque):
+    """``control.safety = "cbf"``: wheel torques ``(..., 2)`` [N m] of every robot of the env
+    ``source`` (any wrapper with ``.unwrapped``, a VecEnv with ``.sim``, or a ``Simulation``)
+    through the barrier filter (:meth:`formation_env.Simulation.safety_filter`), which reads
+    every robot's current state; the same shape back.  ReferencePolicy and the residual
+    wrappers filter with this one function, so a zero residual reproduces the policy."""
+    base = getattr(source, "unwrapped", source)
+    sim = getattr(base, "sim", base)
+    state = getattr(sim, "state", None)
+    if state is None or np.size(torque) != state[..., :2].size:
+        raise ValueError("obs: with control.safety = 'cbf' the policy filters with every "
+                         "robot's state; build it from the env (ReferencePolicy(env)) and "
+                         "pass the observations of all its robots")
+    return sim.safety_filter(torque.reshape(state.shape[:-1] + (2,))).torque.reshape(
+        torque.shape)
+
+
 class ReferencePolicy:
     """The paper's controller as a policy: observations -> normalised wheel torques.
 
@@ -112,17 +129,9 @@ class ReferencePolicy:
         """No state (the interface of the robust variants)."""
 
     def _filtered(self, torque):
-        """``control.safety = "cbf"``: the torques through the barrier filter, which needs every
-        robot's state (:meth:`formation_env.Simulation.safety_filter`): the env's."""
-        base = getattr(self._source, "unwrapped", self._source)
-        sim = getattr(base, "sim", base)
-        state = getattr(sim, "state", None)
-        if state is None or torque.size != state[..., :2].size:
-            raise ValueError("obs: with control.safety = 'cbf' the policy filters with every "
-                             "robot's state; build it from the env (ReferencePolicy(env)) and "
-                             "pass the observations of all its robots")
-        return sim.safety_filter(torque.reshape(state.shape[:-1] + (2,))).torque.reshape(
-            torque.shape)
+        """``control.safety = "cbf"``: the torques through the barrier filter, with the env's
+        state (:func:`barrier_filtered`)."""
+        return barrier_filtered(self._source, torque)
 
     def __call__(self, observations):
         if isinstance(observations, Mapping):

@@ -6,8 +6,10 @@ each agent's action into a *residual* ``r in [-1, 1]^2`` on the reference contro
 ``a = clip(tau_ref / torque_limit + scale * r, -1, 1)``
 
 where ``tau_ref`` is :class:`formation_env.ReferencePolicy`'s torque before its clipping, computed
-from the same observation the agent sees.  A zero residual therefore gives exactly the
-``ReferencePolicy`` action (bit for bit) and the same trajectory.
+from the same observation the agent sees (with ``control.safety = "cbf"``, after the barrier
+filter, as the policy applies it: :func:`formation_env.policies.barrier_filtered`).  A zero
+residual therefore gives exactly the ``ReferencePolicy`` action (bit for bit) and the same
+trajectory.
 
 It wraps either
 
@@ -51,7 +53,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from formation_env import checks
 from formation_env.core import control, spec
 from formation_env.core.simulation import controller_from_observation
-from formation_env.policies import scenario_of
+from formation_env.policies import barrier_filtered, scenario_of
 
 FEATURES = ("reference", "disturbance", "integral")
 FEATURE_BOUNDS = {"reference": 1.0, "disturbance": 2.0, "integral": 5.0}
@@ -70,10 +72,12 @@ def _check_features(features):
 
 class ResidualCore:
     """Array logic shared by the ParallelEnv and VecEnv wrappers, for ``S`` independent robot
-    slots (``(S, obs_dim)`` observations, ``(S, 2)`` residuals); holds the feature state."""
+    slots (``(S, obs_dim)`` observations, ``(S, 2)`` residuals); holds the feature state.
+    ``env``: the wrapped env, whose robots' states the barrier filter reads under
+    ``control.safety = "cbf"`` (its slots are all its robots, in order)."""
 
     def __init__(self, scenario, num_slots, scale=DEFAULT_SCALE, features=FEATURES,
-                 disturbance_filter=0.5, integral_leak=5.0, observer_gain=0.0):
+                 disturbance_filter=0.5, integral_leak=5.0, observer_gain=0.0, env=None):
         if not np.isfinite(scale) or scale < 0:
             raise ValueError(f"scale: expected a finite number >= 0, got {scale!r}")
         if not 0.0 < disturbance_filter <= 1.0:
@@ -94,6 +98,7 @@ class ResidualCore:
         self.alpha = float(disturbance_filter)
         self.leak = float(integral_leak)
         self.num_slots = int(num_slots)
+        self.env = env
         self.set_scenario(scenario)
         self.feature_high = np.repeat([FEATURE_BOUNDS[f] for f in self.features], 2)
         self.reset_state()
@@ -101,6 +106,9 @@ class ResidualCore:
     def set_scenario(self, scenario):
         """Take the controller's gains, nominal model and timing from ``scenario`` (again after
         a reset that overrode the scenario for its episode)."""
+        if scenario.control.safety == "cbf" and self.env is None:
+            raise ValueError("env: with control.safety = 'cbf' the reference is filtered with "
+                             "every robot's state; give the env")
         self.scenario = scenario
         self.dt = scenario.dt
         self.torque_limit = scenario.model.torque_limit
@@ -121,10 +129,19 @@ class ResidualCore:
             arr[slots] = 0.0
         self.has_prev[slots] = False
 
-    def reference(self, obs):
+    def reference(self, obs, stale=None):
         """Reference torque over ``torque_limit``, unclipped, ``(S, 2)`` float64 (plus
-        ``observer_gain`` times the disturbance estimate, when set)."""
-        ref = controller_from_observation(obs, **self.params) / self.torque_limit
+        ``observer_gain`` times the disturbance estimate, when set): ReferencePolicy's, through
+        the barrier filter under ``control.safety = "cbf"`` (the env's current states), except
+        for the slots ``stale`` (index array) whose observations are not of the current
+        state (a VecEnv's terminal observations: their robots were reset)."""
+        torque = controller_from_observation(obs, **self.params)
+        if self.scenario.control.safety == "cbf":
+            filtered = barrier_filtered(self.env, torque)
+            if stale is not None:
+                filtered[stale] = torque[stale]
+            torque = filtered
+        ref = torque / self.torque_limit
         return ref + self.observer_gain * self.estimate if self.observer_gain else ref
 
     def action(self, obs, residual):
@@ -136,16 +153,17 @@ class ResidualCore:
         self.has_prev[:] = True
         return act
 
-    def observe(self, obs, update=True):
+    def observe(self, obs, update=True, stale=None):
         """Append the features to raw observations ``(S, obs_dim)``; ``update`` advances the
-        observer and the integral with this new observation (call once per step)."""
+        observer and the integral with this new observation (call once per step); ``stale``:
+        as in :meth:`reference`."""
         obs = np.asarray(obs, dtype=np.float64)
         if update:
             self._update(obs)
         parts = [obs]
         for f in self.features:
             if f == "reference":
-                parts.append(np.clip(self.reference(obs), -1.0, 1.0))
+                parts.append(np.clip(self.reference(obs, stale), -1.0, 1.0))
             elif f == "disturbance":
                 parts.append(self.estimate)
             else:
@@ -191,7 +209,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
         super().__init__(env)
         self.scenario = scenario_of(env)
         self.core = ResidualCore(self.scenario, len(env.possible_agents), scale, features,
-                                 disturbance_filter, integral_leak, observer_gain)
+                                 disturbance_filter, integral_leak, observer_gain, env)
         self._obs = None
         self.observation_spaces, self.action_spaces = {}, {}
         for a in env.possible_agents:

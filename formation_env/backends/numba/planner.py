@@ -28,17 +28,16 @@ The inputs must be finite (``reform`` checks, else plans with numpy).
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numba
 import numpy as np
 
+from formation_env.backends.numba import FORMULAS
 from formation_env.backends.numba import step as kernels
-from formation_env.core import control, formation, ops
+from formation_env.core import control, formation
 from formation_env.planning import reform
 
 _point, _axis_curve = reform._point, reform._axis_curve
@@ -425,12 +424,8 @@ def _make(digest):
     return stagger, choose, bounds_held, curve
 
 
-# numba's cache of a function sees changes to its own file only: the loops are closures over a
-# digest of the formula sources they compile in (as segment_kernels' are)
-_SOURCES = int.from_bytes(hashlib.sha256(b"".join(
-    Path(m.__file__).read_bytes() for m in (ops, formation, control, reform))).digest()[:7],
-    "little")
-_stagger, _choose, _bounds_held, _curve = _make(_SOURCES)
+# closures over the formulas' one digest (backends/numba/__init__.py), as kernels' drivers are
+_stagger, _choose, _bounds_held, _curve = _make(FORMULAS)
 _pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the rows
 
 

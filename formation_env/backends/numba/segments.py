@@ -27,14 +27,13 @@ loop (the reference the tests compare with).
 
 from __future__ import annotations
 
-import hashlib
 import os
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numba
 import numpy as np
 
+from formation_env.backends.numba import FORMULAS
 from formation_env.backends.numba import step as kernels
 from formation_env.core import formation
 from formation_env.planning import reform
@@ -222,12 +221,8 @@ def _make_drive(formulas):
 
 
 # (error_model "numpy": a plan's division by a duration of 0, discarded by its select, is no error)
-# numba's cache of a function sees changes to its own file only: the loop is a closure over a
-# digest of every source it compiles in (kernels.FORMULAS: the formula modules), as kernels' are
-_SOURCES = int.from_bytes(hashlib.sha256(b"".join(
-    Path(m.__file__).read_bytes() for m in (kernels, reform))).digest()[:7], "little")
-_drive = numba.njit(cache=True, nogil=True, error_model="numpy")(
-    _make_drive(kernels.FORMULAS ^ _SOURCES))
+# a closure over the formulas' one digest (backends/numba/__init__.py), as kernels' drivers are
+_drive = numba.njit(cache=True, nogil=True, error_model="numpy")(_make_drive(FORMULAS))
 _pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the environments
 
 

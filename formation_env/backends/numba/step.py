@@ -20,24 +20,22 @@ nothing in it but the ``prange`` (numba makes an array expression or ``np.zeros`
 parallel kernel a region of its own).  ``tests/test_kernels.py`` checks the equality with the
 numpy backend on every scenario feature.
 
-Caching: numba's cache of a function is invalidated by changes to its own file only, not to the
-files of the functions it calls, so the drivers are closures over a digest of the formula
-modules' sources (:data:`FORMULAS`), which is part of numba's cache key.
+Caching: the drivers are closures over :data:`formation_env.backends.numba.FORMULAS`, the one
+digest of the formula modules' sources, which is part of numba's cache key.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
 import os
-from pathlib import Path
 
 import numba
 import numpy as np
 from llvmlite import ir
 from numba.extending import intrinsic
 
+from formation_env.backends.numba import FORMULAS
 from formation_env.core import control, formation, measures, ops, robot, spec, zones
 
 # compiled into the drivers, never cached on their own (their cache would not see the formulas);
@@ -58,9 +56,6 @@ _OWN_SIZE = spec.OWN_SIZE
 # step of ~150 us or less (the result is the same bits either way)
 PARALLEL_MIN_ROBOTS = 1024
 
-_FORMULA_MODULES = (ops, robot, control, formation, zones, measures, spec)
-FORMULAS = int.from_bytes(hashlib.sha256(b"".join(
-    Path(m.__file__).read_bytes() for m in _FORMULA_MODULES)).digest()[:7], "little")
 
 
 # --- helpers (not formulas) ----------------------------------------------------------------------
@@ -674,46 +669,53 @@ def step(state, *args):
 # --- the paper's controller on observations (policies.ReferencePolicy) ---------------------------
 
 
-@numba.njit(cache=True, nogil=True)  # calls no formula module: its own file keys its cache
-def reference_actions(obs, num_robots, num_tasks, k1, k2, k3, K1, K2, gain, reach, mbar_v, mbar_w,
-                      coriolis, wheel_radius, half_axle, d, torque_limit):
-    """:meth:`formation_env.ReferencePolicy.act` of observations ``(M, size)`` (any float):
-    ``sim.controller_from_observation`` (``control.reference_torque``: eqs 19, 21-22, 28-35)
-    over ``torque_limit``, clipped to [-1, 1], float32 ``(M, 2)``.  Neighbour sums run in
-    neighbour order, as ``control.repulsion``'s (``ops.sequential_sum``)."""
-    M = obs.shape[0]
-    out = np.empty((M, 2), np.float32)
-    base = _OWN_SIZE + num_tasks
-    stuck_terms = np.empty(num_robots - 1)
-    for m in range(M):
-        v, w = np.float64(obs[m, _V]), np.float64(obs[m, _OMEGA])
-        e1, e2 = np.float64(obs[m, _E1]), np.float64(obs[m, _E2])
-        s3, c3 = np.float64(obs[m, _SIN_E3]), np.float64(obs[m, _COS_E3])
-        vr, wr = np.float64(obs[m, _V_R]), np.float64(obs[m, _OMEGA_R])
-        vr_dot, wr_dot = np.float64(obs[m, _DV_R]), np.float64(obs[m, _DOMEGA_R])
-        vc, wc, vc_dot, wc_dot = control.backstepping_terms(
-            e1, e2, s3, c3, v, w, vr, wr, vr_dot, wr_dot, d, k1, k2, k3)  # eq 22
-        # control.repulsion (28-34), delta = P_i - P_j = -(the observed P_j - P_i), summed over
-        # the neighbours in order from the first term, as ops.sequential_sum
-        fx = fy = rx = ry = 0.0
-        for j in range(num_robots - 1):
-            col = base + _BLOCK * j
-            tx, ty, trx, tr_y, stuck_terms[j] = control.repulsion_terms(
-                -np.float64(obs[m, col + _DX]), -np.float64(obs[m, col + _DY]),
-                -np.float64(obs[m, col + _DVX]), -np.float64(obs[m, col + _DVY]), gain, reach)
-            if j == 0:
-                fx, fy, rx, ry = tx, ty, trx, tr_y
-            else:
-                fx, fy, rx, ry = fx + tx, fy + ty, rx + trx, ry + tr_y
-        fx -= _sequential_sum(stuck_terms)
-        # control.rotating_frame_rate, then eqs 35 and 19
-        u_v, u_w = control.acceleration_terms(vc, wc, vc_dot, wc_dot, v, w, fx, fy, rx + w * fy,
-                                              ry - w * fx, d, K1, K2)
-        tr, tl = control.wheel_torques(u_v, u_w, w, mbar_v, mbar_w, coriolis, wheel_radius,
-                                       half_axle)
-        out[m, 0] = np.float32(max(min(tr / torque_limit, 1.0), -1.0))
-        out[m, 1] = np.float32(max(min(tl / torque_limit, 1.0), -1.0))
-    return out
+def _make_reference_actions(formulas):
+    @numba.njit(cache=True, nogil=True)
+    def reference_actions(obs, num_robots, num_tasks, k1, k2, k3, K1, K2, gain, reach, mbar_v,
+                          mbar_w, coriolis, wheel_radius, half_axle, d, torque_limit):
+        """:meth:`formation_env.ReferencePolicy.act` of observations ``(M, size)`` (any float):
+        ``sim.controller_from_observation`` (``control.reference_torque``: eqs 19, 21-22, 28-35)
+        over ``torque_limit``, clipped to [-1, 1], float32 ``(M, 2)``.  Neighbour sums run in
+        neighbour order, as ``control.repulsion``'s (``ops.sequential_sum``)."""
+        assert formulas  # the formulas' digest: in the closure, so in numba's cache key
+        M = obs.shape[0]
+        out = np.empty((M, 2), np.float32)
+        base = _OWN_SIZE + num_tasks
+        stuck_terms = np.empty(num_robots - 1)
+        for m in range(M):
+            v, w = np.float64(obs[m, _V]), np.float64(obs[m, _OMEGA])
+            e1, e2 = np.float64(obs[m, _E1]), np.float64(obs[m, _E2])
+            s3, c3 = np.float64(obs[m, _SIN_E3]), np.float64(obs[m, _COS_E3])
+            vr, wr = np.float64(obs[m, _V_R]), np.float64(obs[m, _OMEGA_R])
+            vr_dot, wr_dot = np.float64(obs[m, _DV_R]), np.float64(obs[m, _DOMEGA_R])
+            vc, wc, vc_dot, wc_dot = control.backstepping_terms(
+                e1, e2, s3, c3, v, w, vr, wr, vr_dot, wr_dot, d, k1, k2, k3)  # eq 22
+            # control.repulsion (28-34), delta = P_i - P_j = -(the observed P_j - P_i), summed over
+            # the neighbours in order from the first term, as ops.sequential_sum
+            fx = fy = rx = ry = 0.0
+            for j in range(num_robots - 1):
+                col = base + _BLOCK * j
+                tx, ty, trx, tr_y, stuck_terms[j] = control.repulsion_terms(
+                    -np.float64(obs[m, col + _DX]), -np.float64(obs[m, col + _DY]),
+                    -np.float64(obs[m, col + _DVX]), -np.float64(obs[m, col + _DVY]), gain, reach)
+                if j == 0:
+                    fx, fy, rx, ry = tx, ty, trx, tr_y
+                else:
+                    fx, fy, rx, ry = fx + tx, fy + ty, rx + trx, ry + tr_y
+            fx -= _sequential_sum(stuck_terms)
+            # control.rotating_frame_rate, then eqs 35 and 19
+            u_v, u_w = control.acceleration_terms(vc, wc, vc_dot, wc_dot, v, w, fx, fy, rx + w * fy,
+                                                  ry - w * fx, d, K1, K2)
+            tr, tl = control.wheel_torques(u_v, u_w, w, mbar_v, mbar_w, coriolis, wheel_radius,
+                                           half_axle)
+            out[m, 0] = np.float32(max(min(tr / torque_limit, 1.0), -1.0))
+            out[m, 1] = np.float32(max(min(tl / torque_limit, 1.0), -1.0))
+        return out
+
+    return reference_actions
+
+
+reference_actions = _make_reference_actions(FORMULAS)
 
 
 # --- random numbers (Simulation._draw_disturbance) -----------------------------------------------
