@@ -4,7 +4,9 @@
 ``seeds[0] + b``, so the seeds must be consecutive: ``range(first, first + n)``) and returns an
 :class:`Episodes` record of every step up to each episode's own end.  The policy is a batched
 controller: ``policy.reset(num_envs)`` once, then ``policy.act(obs) -> actions`` on
-``(B, N, obs_dim)`` observations (the classes of :mod:`formation_env.policies`).  The env's
+``(B, N, obs_dim)`` observations (the classes of :mod:`formation_env.policies`); a policy with
+``bind`` (the privileged oracle) is first bound to the batched env, whose ``privileged()`` it
+reads.  The env's
 same-step autoreset is harmless: samples after an episode's end are masked out (``alive``).
 
 The per-episode figures are :func:`formation_env.analysis.metrics.batch_metrics` of the record.
@@ -58,6 +60,8 @@ def rollout(scenario, policy, seeds, max_cycles=None, backend=None, **overrides)
     sc = load_scenario(scenario, **overrides)
     B = len(seeds)
     env = BatchedFormationEnv(sc, B, max_cycles=max_cycles, backend=backend)
+    if hasattr(policy, "bind"):  # a privileged policy (the oracle) reads this env's privileged()
+        policy.bind(env)
     obs, _ = env.reset(seed=int(seeds[0]))
     policy.reset(B)
     T = env.max_cycles

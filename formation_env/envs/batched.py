@@ -203,6 +203,15 @@ class BatchedFormationEnv:
         drawn), so it is the one the fused step restarts from (``Simulation.restart_template``)."""
         return self.sim.restart_template()[1]
 
+    def privileged(self) -> dict:
+        """Privileged information of every environment's current episode, for an oracle, an
+        asymmetric critic or a teacher: the true plant, friction and disturbance of every robot,
+        named arrays ``(B, N, ...)`` (keys, units: :mod:`formation_env.core.privileged`); after
+        a same-step autoreset, those of the new episode (matching ``obs``)."""
+        from formation_env.core import privileged
+
+        return privileged.privileged(self.sim)
+
     def close(self):
         pass
 

@@ -447,6 +447,14 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
                         tracking_error=err, switch_events=[dict(e) for e in switches])
                 for a, row, err in zip(names, state, tracking, strict=True)}
 
+    def privileged(self) -> dict:
+        """Privileged information of this episode, for an oracle, an asymmetric critic or a
+        teacher: the true plant, friction and disturbance of every robot, named arrays ``(N,
+        ...)`` (keys, units: :mod:`formation_env.core.privileged`).  No policy observes it."""
+        from formation_env.core import privileged
+
+        return {k: v[0] for k, v in privileged.privileged(self.sim).items()}
+
     def state(self):
         """Global state for centralised critics (layout in the module docstring)."""
         sim = self.sim

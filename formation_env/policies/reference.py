@@ -294,14 +294,25 @@ def tuned_parameters(scenario) -> dict:
     return {k: {q: v for q, v in t.items() if q != "tuning"} for k, t in data.items()}
 
 
+PRIVILEGED = ("oracle",)  # policies that read env.privileged(): not deployable, headroom only
+
+
 def make_policy(name: str, env, tuned: bool = False, parameters: Mapping | None = None):
-    """A classical policy by its name in ``CLASSICAL``, acting on ``env``'s scenario.
+    """A classical policy by its name in ``CLASSICAL``, acting on ``env``'s scenario, or the
+    privileged ``"oracle"`` (:class:`formation_env.policies.oracle.OraclePolicy`: the tuned
+    reference gains, or ``parameters``, plus exact feed-forward; ``tuned`` is ignored; built
+    from an env it reads that env's ``privileged()``, else it must be bound with ``bind``).
 
     ``parameters`` (or, with ``tuned=True``, the scenario's shipped tuned table for ``name``)
     sets the controller's gains ``k``, ``K``, ``repulsion_gain`` and the policy's own
     ``alpha`` / ``ki``; the env itself is not changed."""
+    if name == "oracle":
+        from formation_env.policies.oracle import OraclePolicy
+
+        return OraclePolicy(env, parameters)
     if name not in CLASSICAL:
-        raise ValueError(f"policy: expected one of {sorted(CLASSICAL)}, got {name!r}")
+        raise ValueError(f"policy: expected one of {sorted(CLASSICAL) + list(PRIVILEGED)}, "
+                         f"got {name!r}")
     if tuned and parameters is None:
         table = tuned_parameters(env)
         if name not in table:
