@@ -433,9 +433,16 @@ class Simulation:
         self.plant.viscous[ids] = lerp(dist.viscous, u[..., 1])
         self.plant.coulomb[ids] = lerp(dist.coulomb, u[..., 2])
         sign = np.where(u[..., 3:5] < 0.5, -1.0, 1.0)
-        self.disturbance[ids, :, 0] = (sign * lerp(dist.torque_bias, u[..., 5:7])
-                                       * self.torque_limit)
-        self.disturbance[ids, :, 1] = lerp(dist.torque_amplitude, u[..., 7:9]) * self.torque_limit
+        if max(dist.torque_bias_nm) > 0:  # the absolute form [N m] (schema: not both)
+            self.disturbance[ids, :, 0] = sign * lerp(dist.torque_bias_nm, u[..., 5:7])
+        else:
+            self.disturbance[ids, :, 0] = (sign * lerp(dist.torque_bias, u[..., 5:7])
+                                           * self.torque_limit)
+        if max(dist.torque_amplitude_nm) > 0:
+            self.disturbance[ids, :, 1] = lerp(dist.torque_amplitude_nm, u[..., 7:9])
+        else:
+            self.disturbance[ids, :, 1] = (lerp(dist.torque_amplitude, u[..., 7:9])
+                                           * self.torque_limit)
         self.disturbance[ids, :, 2] = lerp(dist.torque_frequency, u[..., 9:11])
         self.disturbance[ids, :, 3] = 2.0 * np.pi * u[..., 11:12]
         plant = self.plant  # which terms the plant has, for robot.rk4_step

@@ -448,12 +448,21 @@ class Disturbance:
     torque_amplitude: tuple[float, float] = key(Interval(), "fraction of torque_limit",
                                                 default=(0.0, 0.0))
     torque_frequency: tuple[float, float] = key(Interval(), "Hz", default=(0.1, 0.5))
+    torque_bias_nm: tuple[float, float] = key(
+        Interval(), "N m, random sign: `torque_bias` in absolute form, which holds when "
+        "`torque_limit` changes (a robustness study); only one of the two may be non-zero",
+        default=(0.0, 0.0))
+    torque_amplitude_nm: tuple[float, float] = key(
+        Interval(), "N m: `torque_amplitude` in absolute form; only one of the two may be "
+        "non-zero", default=(0.0, 0.0))
 
     @property
     def active(self) -> bool:
         return any(max(abs(a), abs(b)) > 0 for a, b in (self.payload, self.viscous, self.coulomb,
                                                           self.torque_bias,
-                                                          self.torque_amplitude))
+                                                          self.torque_amplitude,
+                                                          self.torque_bias_nm,
+                                                          self.torque_amplitude_nm))
 
     @classmethod
     def _finish(cls, values, at):
@@ -461,6 +470,12 @@ class Disturbance:
         one of the wheel friction is ``-2 (c + mu / eps) / mass`` (or ``R^2 / I_c`` for
         turning)."""
         dist, model = cls(**values), at.scope["model"]
+        for name in ("torque_bias", "torque_amplitude"):
+            if max(getattr(dist, name)) > 0 and max(getattr(dist, name + "_nm")) > 0:
+                at.key(name + "_nm").fail(
+                    f"give the disturbance as a fraction of torque_limit ({name}) or in N m "
+                    f"({name}_nm), not both: got {list(getattr(dist, name))} and "
+                    f"{list(getattr(dist, name + '_nm'))}")
         h = at.scope["dt"] / at.scope["substeps"]
         lightest = 1.0 + dist.payload[0]
         slope = 2.0 * (dist.viscous[1] + dist.coulomb[1] / COULOMB_SMOOTHING)
@@ -491,6 +506,14 @@ class Reward:
     task: float = key(Number(0.0, 1.0, strict=False),
                       "share of a step's reward paid while a capable robot leads the zone's "
                       "task", default=0.1)
+    version: int = key(Number(integer=True, choices=(1, 2)),
+                       "1: the v1 reward (env.py, \"Rewards\"); 2: env v2's, which pays the "
+                       "disturbance-rejection score's terms (analysis/tasks.py); the ids "
+                       "`formation_env/<scenario>-v2` set it", default=1)
+    steady_after: float = key(_NON_NEGATIVE,
+                              "s after the start and every zone switch from which a step is in "
+                              "the settled window: the disturbance-rejection score's samples "
+                              "and, with `version = 2`, the steps that pay", default=10.0)
 
 
 @dataclass(frozen=True, kw_only=True)
