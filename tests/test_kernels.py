@@ -336,7 +336,8 @@ REAL = st.one_of(st.floats(-1e3, 1e3), uniform(-1e3, 1e3), uniform(-2.0, 2.0),
 ANGLE = floats(-20.0, 20.0)
 POSITIVE = st.one_of(floats(1e-3, 1e3), uniform(0.01, 2.0))
 FLAG = st.booleans()
-WEIGHTS = st.builds(measures.RewardWeights, *[st.floats(0.0, 1e4)] * 6)
+WEIGHTS = st.builds(measures.RewardWeights, *[st.floats(0.0, 1e4)] * 6,
+                    st.sampled_from([1.0, 2.0]), st.floats(0.0, 20.0))
 PLANT = (POSITIVE, POSITIVE, REAL, floats(0.0, 10.0), floats(0.0, 10.0), POSITIVE, REAL)
 # (function, strategies of its arguments, which arguments stay scalars in the numpy call)
 FORMULAS = {
@@ -388,7 +389,8 @@ FORMULAS = {
     "measures.effort": (measures.effort, (REAL, REAL), ()),
     "measures.reward": (measures.reward, (floats(0.0, 1e3), floats(0.0, 1e3),
                                           floats(0.0, 1e3), FLAG, floats(0.0, 2.0),
-                                          st.sampled_from([0.0, 1.0]), FLAG, WEIGHTS), (7,)),
+                                          st.sampled_from([0.0, 1.0]), FLAG,
+                                          floats(0.0, 40.0), WEIGHTS), (8,)),
 }
 _COMPILED = {}
 

@@ -16,6 +16,18 @@ Policies (``policy`` and ``--compare``):
   :class:`formation_env.wrappers.LeaderSelectWrapper` (the paper's rule is ``specialist``);
 * a leader model directory (``model.zip``, ``config.json`` from ``train_leader.py``).
 
+* ``oracle``: the privileged oracle (:mod:`formation_env.policies.oracle`, not deployable), and
+  ``floor``: the tuned reference on the scenario without disturbances (the oracle's floor);
+  both are added to every controller table (``--no-headroom`` leaves them out).
+
+For controllers the first table is the task's score (:mod:`formation_env.analysis.tasks`, whose
+docstrings define it): the disturbance-rejection score over the scenario's settled window as
+IQM [95 % stratified-bootstrap interval], the mean of the worst 5 % of episodes and the worst,
+its parts (settled formation and tracking RMS, effort), the censored re-formation time with the
+unsettled switches counted, the episodes with a collision and those without a score (NaN), the
+two-sided Wilcoxon p against the first policy, and ``gap closed`` = (strongest classical -
+policy) / (strongest classical - oracle) on the score's IQM.
+
 For each policy it runs episodes with seeds ``seed, seed + 1, ...`` (default: the held-out set
 of :data:`analysis.stats.SEEDS`, from 30000) and reports the mean and 95% interval (Student
 t over episodes) of: the episode-mean formation error, the mean tracking error, the minimum
@@ -52,7 +64,7 @@ if str(ROOT) not in sys.path:
 import formation_env  # noqa: E402
 from baselines.rollout import episode_figures, rollout  # noqa: E402
 from formation_env import policies  # noqa: E402
-from formation_env.analysis import stats  # noqa: E402
+from formation_env.analysis import stats, tasks  # noqa: E402
 from formation_env.envs.leader_choice import RULES  # noqa: E402
 from formation_env.wrappers.residual import ResidualCore, ResidualParallelEnv  # noqa: E402
 from training import checkpoints  # noqa: E402
@@ -83,11 +95,18 @@ def load_model(cls, model_dir, **kwargs):
                                   recorded_in=model_dir / "config.json", **kwargs)
 
 
-CONTROL_BASELINES = tuple(policies.CLASSICAL) + tuple(f"tuned-{p}" for p in policies.CLASSICAL)
-# the benchmark's figures (formation_env.analysis.metrics.separated_metrics), for every controller
+CLASSICAL_BASELINES = (tuple(policies.CLASSICAL)
+                       + tuple(f"tuned-{p}" for p in policies.CLASSICAL))
+HEADROOM = ("oracle", "floor")  # the privileged oracle, the tuned reference without disturbance
+CONTROL_BASELINES = CLASSICAL_BASELINES + HEADROOM
+# the diagnostic figures (formation_env.analysis.metrics.separated_metrics), for every
+# controller; reform_peak_error (the reference's jump, equal for every policy) and collided
+# (counted in the task table) are left out: they rank no policy
 BENCH_METRICS = ("steady_formation_rms", "steady_tracking_rms", "reform_settle_time",
-                 "reform_peak_error", "reform_overshoot", "min_body_gap", "collided",
-                 "rms_torque", "saturated_fraction")
+                 "reform_unsettled", "reform_overshoot", "min_body_gap", "rms_torque",
+                 "saturated_fraction")
+# the task's score and its parts (formation_env.analysis.tasks), reported first
+TASK_METRICS = tasks.REJECTION_KEYS + tasks.REFORMATION_KEYS
 
 
 def kind_of(policy: str) -> str:
@@ -173,10 +192,19 @@ def make_control_policy(policy, kind, env):
     """A batched controller (``reset``, ``reset_envs``, ``act``; also callable on one env's
     observation dict): a classical policy of :mod:`formation_env.policies` (``tuned-<name>``:
     with the scenario's shipped tuned gains) or a residual model."""
+    if kind == "floor":  # the oracle's loop without disturbance (control_rows drops them)
+        return policies.make_policy("reference", env, tuned=True)
     if kind in CONTROL_BASELINES:
         name = kind.removeprefix("tuned-")
         return policies.make_policy(name, env, tuned=kind.startswith("tuned-"))
     return ResidualModelPolicy(policy, policies.scenario_of(env))
+
+
+def undisturbed(scenario):
+    """``scenario`` with every disturbance off (where ``floor`` runs)."""
+    off = {k: [0.0, 0.0] for k in ("payload", "viscous", "coulomb", "torque_bias",
+                                   "torque_amplitude", "torque_bias_nm", "torque_amplitude_nm")}
+    return formation_env.load_scenario(scenario, disturbance=off)
 
 
 # --- running -------------------------------------------------------------------------------------
@@ -188,6 +216,12 @@ def control_rows(scenario, policy, seeds, max_cycles=None) -> list[dict]:
     :data:`RESIDUAL_METRICS` and the benchmark's :data:`BENCH_METRICS`."""
     ep = rollout(scenario, policy, seeds, max_cycles=max_cycles)
     figs = episode_figures(ep)
+    sc = formation_env.load_scenario(scenario)
+    figs.update(tasks.rejection_figures(ep.time, ep.alive, ep.active_zone, ep.formation_error,
+                                        ep.tracking_error, ep.action, figs["collided"],
+                                        sc.reward.steady_after))
+    figs.update(tasks.reformation_figures(ep.time, ep.alive, ep.active_zone,
+                                          ep.formation_error))
     alive = ep.alive
     n = alive.sum(0)
     fe = np.where(alive, ep.formation_error, 0.0).sum(0) / n
@@ -202,7 +236,8 @@ def control_rows(scenario, policy, seeds, max_cycles=None) -> list[dict]:
                    min_separation=float(figs["min_separation"][b]),
                    collisions=int(figs["collision_steps"][b]), steps=int(n[b]),
                    **{"return": float(ret[b])})
-        row.update({k: float(figs[k][b]) for k in BENCH_METRICS})
+        row.update({k: float(figs[k][b]) for k in BENCH_METRICS + TASK_METRICS
+                    + ("collided",)})
         rows.append(row)
     return rows
 
@@ -289,8 +324,10 @@ def evaluate(policy, scenario, episodes=20, seed=10_000, max_cycles=None, leader
     rows = []
     if kind in CONTROL_BASELINES or kind == "residual":
         sc = formation_env.load_scenario(scenario)
+        if kind == "floor":
+            sc = undisturbed(sc)
         rows = control_rows(sc, make_control_policy(policy, kind, sc), seeds, max_cycles)
-        keys = RESIDUAL_METRICS + BENCH_METRICS
+        keys = RESIDUAL_METRICS + BENCH_METRICS + TASK_METRICS
     else:
         from formation_env.wrappers import LeaderSelectWrapper
 
@@ -355,6 +392,50 @@ def benchmark_table(all_rows: dict, keys) -> str:
     return "\n".join(lines)
 
 
+def _cell(x, digits=3, scale=1.0):
+    return "n/a" if not np.isfinite(x) else f"{scale * x:.{digits}g}"
+
+
+def task_table(all_rows: dict, classical=CLASSICAL_BASELINES, oracle="oracle") -> str:
+    """Markdown: the task's score first (:mod:`formation_env.analysis.tasks`), per policy: the
+    disturbance-rejection score [mm] as IQM [95 % interval], worst-5 % mean and max; its parts
+    (IQM, mm: settled formation and tracking RMS; effort); the censored re-formation time
+    [s] (IQM) and the unsettled switches (of all); the episodes with a collision and those
+    with no score (NaN); the Wilcoxon p against the first policy; ``gap closed`` =
+    (strongest classical - policy) / (strongest classical - oracle) on the score's IQM (the
+    strongest classical: the lowest IQM among ``classical`` in the table)."""
+    first = next(iter(all_rows))
+    score = {name: tasks.summary([r["rejection_score"] for r in rows])
+             for name, rows in all_rows.items()}
+    present = [n for n in all_rows if n in classical]
+    strongest = min(present, key=lambda n: score[n]["iqm"]) if present else None
+    head = ["policy", "score [mm] IQM [95% CI]", "worst 5% [mm]", "max [mm]",
+            "settled formation RMS [mm]", "settled tracking RMS [mm]", "effort |a|",
+            "re-form time [s]", "unsettled switches", "collided", "NaN", "p", "gap closed"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, rows in all_rows.items():
+        s = score[name]
+        parts = [tasks.summary([r[k] for r in rows]) for k in
+                 ("settled_formation_rms", "settled_tracking_rms", "settled_effort",
+                  "reform_time")]
+        fails = int(np.nansum([r["reform_failures"] for r in rows]))
+        switches = int(np.nansum([r["reform_switches"] for r in rows]))
+        collided = int(sum(r["collided"] > 0 for r in rows))
+        p = ("" if name == first else
+             f"{stats.paired_test([r['rejection_score'] for r in rows], [r['rejection_score'] for r in all_rows[first]])['p_value']:.2g}")  # noqa: E501
+        gap = ("" if strongest is None or oracle not in score else
+               f"{tasks.gap_closed(s['iqm'], score[strongest]['iqm'], score[oracle]['iqm']):.2f}")
+        cells = [name, f"{_cell(s['iqm'], 3, 1e3)} [{_cell(s['low'], 3, 1e3)}, "
+                       f"{_cell(s['high'], 3, 1e3)}]",
+                 _cell(s["worst5"], 3, 1e3), _cell(s["max"], 3, 1e3),
+                 _cell(parts[0]["iqm"], 3, 1e3), _cell(parts[1]["iqm"], 3, 1e3),
+                 _cell(parts[2]["iqm"], 3), _cell(parts[3]["iqm"], 3),
+                 f"{fails} of {switches}", f"{collided} of {len(rows)}", str(s["nan"]), p, gap]
+        lines.append("| " + " | ".join(cells) + " |")
+    note = (f"strongest classical: {strongest}" if strongest else "no classical baseline")
+    return "\n".join(lines) + f"\n\n({note}; gap closed 0 = it, 1 = the oracle)"
+
+
 def paired_tests(all_rows: dict, keys) -> dict:
     """Wilcoxon signed-rank tests of every policy against the first, per metric."""
     first = next(iter(all_rows))
@@ -407,6 +488,8 @@ def build_parser():
     p.add_argument("--plots", action="store_true", help="save figures of the first episode")
     p.add_argument("--jobs", type=int, default=1, help="policies evaluated in parallel processes")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-headroom", action="store_true",
+                   help="leave the oracle and floor rows out of a controller table")
     return p
 
 
@@ -417,6 +500,9 @@ def main(argv=None) -> int:
     leader = any(k in ("rule", "leader") for k in kinds)
     if leader and not all(k in ("rule", "leader") for k in kinds):
         raise SystemExit("error: cannot mix leader-choice and controller policies in one table")
+    if not leader and not args.no_headroom:  # headroom beside every controller table
+        policies += [h for h in HEADROOM if h not in policies]
+        kinds = [kind_of(p) for p in policies]
     scenario = args.scenario
     if scenario is None:
         models = [p for p, k in zip(policies, kinds) if k in ("residual", "leader")]
@@ -443,9 +529,17 @@ def main(argv=None) -> int:
     text = header + "\n\n" + table + "\n"
     tests = {}
     if not leader:
+        sc = formation_env.load_scenario(scenario)
+        text = (header + f"\n\nThe task's score (formation_env.analysis.tasks), settled window "
+                f"from {sc.reward.steady_after:g} s after the start and every switch; IQM "
+                f"[95% stratified-bootstrap interval] over episodes, worst 5 % and max; p: "
+                f"two-sided Wilcoxon signed-rank on the score against {next(iter(all_rows))}"
+                f"\n\n" + task_table(all_rows) + "\n\nWhole-episode means:\n\n" + table
+                + "\n")
         bench = benchmark_table(all_rows, BENCH_METRICS)
-        tests = paired_tests(all_rows, BENCH_METRICS)
-        text += ("\nIQM [95% stratified-bootstrap interval] over episodes; p: two-sided Wilcoxon "
+        tests = paired_tests(all_rows, BENCH_METRICS + ("rejection_score",))
+        text += ("\nDiagnostics (formation_env.analysis.metrics.separated_metrics): IQM [95% "
+                 "stratified-bootstrap interval] over episodes; p: two-sided Wilcoxon "
                  f"signed-rank against {next(iter(all_rows))} on the same seeds\n\n"
                  + bench + "\n")
     print(text)

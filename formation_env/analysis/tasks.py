@@ -67,9 +67,11 @@ import numpy as np
 
 from formation_env.analysis import stats
 from formation_env.analysis.metrics import SETTLE_THRESHOLD, runs, settling_index
+from formation_env.core import measures
 
-EFFORT_SCALE = 1e-3  # m per unit of normalised action |a_i|: lambda of the score
-LOST_ERROR = 0.1  # m: sigma, the per-step error at which the score's cost saturates
+# lambda (m per unit of normalised action |a_i|) and sigma (m, where the cost saturates): kept
+# beside the reward formula, which env v2 derives its weights from (measures.REWARD_V2)
+EFFORT_SCALE, LOST_ERROR = measures.EFFORT_SCALE, measures.LOST_ERROR
 SETTLED_TOLERANCE = 2.5e-4  # m: the undisturbed loop's binned error that counts as settled
 BIN = 2.0  # s: the bins of the binned error after a switch (benchmarks.settle_window)
 WORST_SHARE = 0.05  # the worst 5 % of episodes, beside the IQM

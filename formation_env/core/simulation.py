@@ -950,8 +950,8 @@ class Simulation:
         rates = rates if has_rates else [self._no_rates] * 3
         obs, rewards, *values = kernels.evaluate(
             self.state, self._heading, *self._frame_table(), offsets, *rates, has_rates,
-            self.leader, self.active_zone, self.time, self._kernel_array(action, 2),
-            *self._evaluate_constants)
+            self.leader, self.active_zone, self.time, self.switch_time,
+            self._kernel_array(action, 2), *self._evaluate_constants)
         return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
 
     def transition(self, action, max_cycles, name="actions"):
@@ -1045,4 +1045,5 @@ class Simulation:
         return measures.reward(m["tracking_error"], m["formation_error"][:, None], m["intrusion"],
                                m["robot_collision"], measures.effort(action[..., 0],
                                                                       action[..., 1]),
-                               m["task_led"][:, None], crashed, self._reward_weights)
+                               m["task_led"][:, None], crashed,
+                               (self.time - self.switch_time)[:, None], self._reward_weights)

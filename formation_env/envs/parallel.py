@@ -183,10 +183,12 @@ against an index.
 Registration
 ------------
 ``import formation_env`` registers every built-in scenario in PettingZoo's registry as
-``formation_env/<scenario>-v1`` (parallel and AEC), e.g.
-``pettingzoo.make("parallel", "formation_env/paper-v1")``.  The ids exist only after
-``import formation_env`` and with PettingZoo >= 1.27 (older releases have no registry; call
-``parallel_env(name)`` directly).
+``formation_env/<scenario>-v1`` and ``formation_env/<scenario>-v2`` (parallel and AEC), e.g.
+``pettingzoo.make("parallel", "formation_env/paper_disturbed-v2")``; v2 is v1 with the
+overrides ``reward=measures.REWARD_V2`` (the same as ``parallel_env(name,
+reward=formation_env.core.measures.REWARD_V2)``, or ``reward.version = 2`` in a file).
+The ids exist only after ``import formation_env`` and with PettingZoo >= 1.27 (older
+releases have no registry; call ``parallel_env(name)`` directly).
 
 Copies
 ------
@@ -202,6 +204,24 @@ Version history
   terminal crash penalty of ``w_collision (max_steps + 1)`` for every agent; the ``collision``
   weight is now in units of the best episode return (default 1, was 2000 per step) and must be
   ``>= 1``, ``task`` a share in ``[0, 1]``.  Name ``formation_v1``.
+* v2 (issue 25; v1 stays registered and is the default of ``parallel_env``): the reward
+  pays the disturbance-rejection score (``formation_env/analysis/tasks.py``), so that the
+  episode return ranks policies as the benchmark's tables do.  Per agent ``i`` on a step
+  without a collision, ``r_i = 1 - min(c_i / sigma^2, 1)`` on the steps of the settled window
+  (at least ``reward.steady_after`` s after the start and the last zone switch) and ``0``
+  before, with ``c_i = e_f^2 + |e_i|^2 + lambda^2 |a_i|^2`` (shape error, own tracking
+  error, ``lambda = 1 mm``, ``sigma = 0.1 m``: weights ``tracking = formation = 100``,
+  ``effort = 1e-4``); ``separation`` and ``task`` are not paid.  A completed episode returns
+  ``|W| (1 - score^2 / sigma^2)`` in the mean over agents (``|W|`` its window's steps), a
+  decreasing function of its score; the collision terms are v1's, so a crash still never
+  pays.  Derivation: docs/benchmark.md.
+
+Privileged information (``env.unwrapped.privileged()``)
+--------------------------------------------------------
+The true plant, friction and wheel disturbance of the episode's robots as named arrays
+``(N, ...)`` (keys and units: :mod:`formation_env.core.privileged`), for the privileged oracle
+(``formation_env.policies.make_policy("oracle", env)``), an asymmetric critic or a teacher.
+No observation carries it.  ``BatchedFormationEnv.privileged()`` gives ``(B, N, ...)``.
 """
 
 from __future__ import annotations
@@ -218,12 +238,15 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from formation_env import checks
-from formation_env.core import simulation, spec
+from formation_env.core import measures, simulation, spec
 from formation_env.core.zones import NO_ZONE
 from formation_env.scenario import Scenario, load_scenario
 
 ENV_NAME = "formation_v1"
 VERSION = 1
+# the registered versions: their overrides of the scenario (v2: the reward that pays the task's
+# score, measures.REWARD_V2; see "Version history")
+VERSIONS = {1: {}, 2: {"reward": measures.REWARD_V2}}
 RENDER_MODES = ("human", "rgb_array")
 MAX_RENDER_FPS = 60
 POSITION_BOUND = spec.POSITION_BOUND  # m, world positions in the state vector
@@ -574,10 +597,11 @@ def register_builtin_scenarios() -> bool:
     from formation_env.scenario import builtin_scenarios
 
     for name in builtin_scenarios():
-        env_id = f"formation_env/{name}-v{VERSION}"
-        for kind, entry, registry in (("parallel", "parallel_env", parallel_registry),
-                                      ("aec", "env", aec_registry)):
-            if env_id not in registry:
-                register(kind, env_id, entry_point=f"formation_env.envs.parallel:{entry}",
-                         kwargs={"scenario": name})
+        for version, extra in VERSIONS.items():
+            env_id = f"formation_env/{name}-v{version}"
+            for kind, entry, registry in (("parallel", "parallel_env", parallel_registry),
+                                          ("aec", "env", aec_registry)):
+                if env_id not in registry:
+                    register(kind, env_id, entry_point=f"formation_env.envs.parallel:{entry}",
+                             kwargs={"scenario": name, **copy.deepcopy(extra)})
     return True

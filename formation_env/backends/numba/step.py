@@ -118,10 +118,10 @@ def _negative(a):
 def _weights(w):
     """:class:`measures.RewardWeights` from its fields in an array (numba types a namedtuple
     argument in Python, ~9 us a call; an array in C)."""
-    return measures.RewardWeights(w[0], w[1], w[2], w[3], w[4], w[5])
+    return measures.RewardWeights(w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7])
 
 
-assert len(measures.RewardWeights._fields) == 6  # the fields _weights reads
+assert len(measures.RewardWeights._fields) == 8  # the fields _weights reads
 
 
 # --- advance: Simulation.step --------------------------------------------------------------------
@@ -217,7 +217,7 @@ def _evaluate_envs(first, stop, inputs, constants, weights, outputs):
     """Environments ``first`` to ``stop - 1`` of :func:`evaluate` (its arguments packed in
     tuples: unpacked once per chunk of environments, not per environment)."""
     (state, memo, frame_table, frame_rows, offsets, rate1, rate2, rate3, leader, active_zone,
-     time, action) = inputs
+     time, switch_time, action) = inputs
     (has_rates, d, zone_flags, task_led_table, low, high, body_gap, reach, path_end,
      terminate_on_collision) = constants
     (obs, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
@@ -333,7 +333,7 @@ def _evaluate_envs(first, stop, inputs, constants, weights, outputs):
             rewards[b, i] = measures.reward(
                 tracking[b, i], fe, intrusion[b, i], robot_collision[b, i],
                 measures.effort(action[b, i, 0], action[b, i, 1]), 1.0 if led else 0.0, crashed,
-                weights)
+                time[b] - switch_time[b], weights)
 
 
 @_inner
@@ -356,7 +356,8 @@ def _evaluate_chunk(first, stop, inputs, constants, weight_array, outputs):
 
 def _make_evaluate(parallel, formulas):
     def evaluate(state, heading, frame_table, frame_rows, offsets, rate1, rate2, rate3,
-                 has_rates, leader, active_zone, time, action, d, zone_flags, task_led_table,
+                 has_rates, leader, active_zone, time, switch_time, action, d, zone_flags,
+                 task_led_table,
                  observation_high, obs_size, body_gap, reach, path_end, weight_array,
                  terminate_on_collision, chunks):
         """:meth:`Simulation.snapshot`, ``observations``, ``measurements`` and ``rewards`` at
@@ -379,7 +380,7 @@ def _make_evaluate(parallel, formulas):
         count = -(-B // size)
         for chunk in numba.prange(count):  # each with its own scratch memory (tuples: see step)
             inputs = (state, memo, frame_table, frame_rows, offsets, rate1, rate2, rate3, leader,
-                      active_zone, time, action)
+                      active_zone, time, switch_time, action)
             constants = (has_rates, d, zone_flags, task_led_table, low, observation_high,
                          body_gap, reach, path_end, terminate_on_collision)
             outputs = (obs, rewards, separations, min_separation, gaps, collision,
@@ -571,7 +572,8 @@ def _make_step(parallel, formulas):
                       offset_target, switch_time, prior_leader, prior_slots, specialist,
                       shape_offsets)
             evaluate_inputs = (end_state, memo, frame_table, steps, offset_target, no_rates,
-                               no_rates, no_rates, leader, active_zone, new_time, action)
+                               no_rates, no_rates, leader, active_zone, new_time, switch_time,
+                               action)
             evaluate_constants = (False, d, zone_flags, task_led_table, low, observation_high,
                                   body_gap, reach, path_end, terminate_on_collision)
             evaluate_outputs = (obs, rewards, separations, min_separation, gaps, collision,
