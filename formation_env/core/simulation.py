@@ -441,9 +441,16 @@ class Simulation:
         self.plant.viscous[ids] = lerp(dist.viscous, u[..., 1])
         self.plant.coulomb[ids] = lerp(dist.coulomb, u[..., 2])
         sign = np.where(u[..., 3:5] < 0.5, -1.0, 1.0)
-        self.disturbance[ids, :, 0] = (sign * lerp(dist.torque_bias, u[..., 5:7])
-                                       * self.torque_limit)
-        self.disturbance[ids, :, 1] = lerp(dist.torque_amplitude, u[..., 7:9]) * self.torque_limit
+        if max(dist.torque_bias_nm) > 0:  # the absolute form [N m] (schema: not both)
+            self.disturbance[ids, :, 0] = sign * lerp(dist.torque_bias_nm, u[..., 5:7])
+        else:
+            self.disturbance[ids, :, 0] = (sign * lerp(dist.torque_bias, u[..., 5:7])
+                                           * self.torque_limit)
+        if max(dist.torque_amplitude_nm) > 0:
+            self.disturbance[ids, :, 1] = lerp(dist.torque_amplitude_nm, u[..., 7:9])
+        else:
+            self.disturbance[ids, :, 1] = (lerp(dist.torque_amplitude, u[..., 7:9])
+                                           * self.torque_limit)
         self.disturbance[ids, :, 2] = lerp(dist.torque_frequency, u[..., 9:11])
         self.disturbance[ids, :, 3] = 2.0 * np.pi * u[..., 11:12]
         plant = self.plant  # which terms the plant has, for robot.rk4_step
@@ -951,8 +958,8 @@ class Simulation:
         rates = rates if has_rates else [self._no_rates] * 3
         obs, rewards, *values = kernels.evaluate(
             self.state, self._heading, *self._frame_table(), offsets, *rates, has_rates,
-            self.leader, self.active_zone, self.time, self._kernel_array(action, 2),
-            *self._evaluate_constants)
+            self.leader, self.active_zone, self.time, self.switch_time,
+            self._kernel_array(action, 2), *self._evaluate_constants)
         return obs, dict(zip(MEASUREMENTS, values, strict=True)), rewards
 
     def transition(self, action, max_cycles, name="actions"):
@@ -1046,4 +1053,5 @@ class Simulation:
         return measures.reward(m["tracking_error"], m["formation_error"][:, None], m["intrusion"],
                                m["robot_collision"], measures.effort(action[..., 0],
                                                                       action[..., 1]),
-                               m["task_led"][:, None], crashed, self._reward_weights)
+                               m["task_led"][:, None], crashed,
+                               (self.time - self.switch_time)[:, None], self._reward_weights)
