@@ -13,6 +13,7 @@ any other key is ignored with a ``UserWarning`` naming it (PettingZoo's own API 
 
 from __future__ import annotations
 
+import reprlib
 import warnings
 from collections.abc import Mapping
 
@@ -24,6 +25,20 @@ NUMERIC_KINDS = "biuf"  # NumPy dtype kinds accepted as numbers: bool, int, uint
 RESET_OPTIONS = ("poses", "scenario", "robot_order")  # every key some formation env understands
 
 
+def short(value, limit: int = 80) -> str:
+    """A bounded repr of ``value`` for an error message: at most ``limit`` characters, and
+    the work bounded too (a hostile value may be a huge or deeply nested structure, or an
+    integer of a million digits)."""
+    r = reprlib.Repr()
+    r.maxlevel, r.maxtuple, r.maxlist, r.maxdict, r.maxset = 3, 6, 6, 6, 6
+    r.maxstring, r.maxother, r.maxlong = limit, limit, 40
+    try:
+        text = r.repr(value)
+    except Exception as exc:  # a failing __repr__
+        text = f"<{type(value).__name__}: repr failed: {type(exc).__name__}>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _is_int(value) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, np.integer))
 
@@ -31,20 +46,21 @@ def _is_int(value) -> bool:
 def seed(value, name: str = "seed") -> int | None:
     """``None`` or a non-negative integer, as a Python int."""
     if value is not None and (not _is_int(value) or value < 0):
-        raise ValueError(f"{name}: expected None or a non-negative integer, got {value!r}")
+        raise ValueError(f"{name}: expected None or a non-negative integer, got {short(value)}")
     return None if value is None else int(value)
 
 
 def positive_int(value, name: str) -> int:
     if not _is_int(value) or value < 1:
-        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+        raise ValueError(f"{name}: expected a positive integer, got {short(value)}")
     return int(value)
 
 
 def max_cycles(value) -> int | None:
     """``None`` (the scenario's length) or a positive integer."""
     if value is not None and (not _is_int(value) or value < 1):
-        raise ValueError(f"max_cycles: expected None or a positive integer, got {value!r}")
+        raise ValueError(f"max_cycles: expected None or a positive integer, got "
+                         f"{short(value)}")
     return None if value is None else int(value)
 
 
@@ -56,7 +72,7 @@ def numbers(value, name: str, what: str) -> np.ndarray:
         raise ValueError(f"{name}: expected {what}, got {type(value).__name__} "
                          f"({type(exc).__name__}: {exc})") from exc
     if arr.dtype.kind not in NUMERIC_KINDS:  # not strings, complex, objects, None
-        raise ValueError(f"{name}: expected {what}, got dtype {arr.dtype} ({value!r:.80})")
+        raise ValueError(f"{name}: expected {what}, got dtype {arr.dtype} ({short(value)})")
     return arr
 
 
@@ -222,5 +238,5 @@ def robot_order(value, num_robots: int, num_envs: int | None = None,
             and (np.sort(arr, -1) == np.arange(num_robots)).all()):
         rows = "" if num_envs is None else f" (one per env, or one for all {count})"
         raise ValueError(f"{name}: expected a permutation of the robot indices "
-                         f"0..{num_robots - 1}{rows}, got {value!r:.80}")
+                         f"0..{num_robots - 1}{rows}, got {short(value)}")
     return arr.astype(np.int64)

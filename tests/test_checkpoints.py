@@ -249,7 +249,7 @@ def test_cli_errors_are_one_line_without_traceback(run, tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.startswith(f"error: {tmp_path / 'none' / 'checkpoints' / 'latest.json'}")
 
-    model = run / "final" / "model.zip"
+    model = run / "final" / "policy.npz"
     _truncate(model)
     proc = subprocess.run(_script("evaluate.py", run / "final", "--episodes", 1, "--quiet",
                                   "--out", tmp_path / "eval"),
@@ -261,7 +261,7 @@ def test_cli_errors_are_one_line_without_traceback(run, tmp_path):
 
 @pytest.mark.parametrize("records", [True, False], ids=["recorded", "unrecorded"])
 @pytest.mark.parametrize("damage", list(DAMAGE))
-@pytest.mark.parametrize("name", ["model.zip", "vecnormalize.npz", "config.json"])
+@pytest.mark.parametrize("name", ["policy.npz", "vecnormalize.npz", "config.json"])
 def test_evaluate_damaged_model_directory_is_a_clear_error(run, tmp_path, name, damage,
                                                            records):
     final = run / "final"
@@ -276,8 +276,8 @@ def test_evaluate_damaged_model_directory_is_a_clear_error(run, tmp_path, name, 
 
 
 def test_evaluate_directory_without_model_is_a_clear_error(run, tmp_path):
-    (run / "final" / "model.zip").unlink()
-    with pytest.raises(CheckpointError, match="model.zip: missing"):
+    (run / "final" / "policy.npz").unlink()
+    with pytest.raises(CheckpointError, match="policy.npz: missing"):
         evaluate.main([str(run / "final"), "--quiet", "--out", str(tmp_path / "eval")])
 
 
@@ -323,3 +323,188 @@ def test_leader_checkpoint_and_resume(tmp_path, capsys, fast_shared_scenario):
     _truncate(ckpt / "model_8.zip")
     with pytest.raises(CheckpointError, match="model_8.zip"):
         train_leader.main(["--total-timesteps", "12", "--resume", *common])
+
+
+# --- never rewritten: a kill at every write point leaves a resumable run (issue 27, 3) ----------
+
+CHECKPOINT_STAGES = ["model", "vecnormalize", "latest", "prune"]
+MODEL_DIR_STAGES = ["dir:policy", "dir:vecnormalize", "dir:config", "dir:prune"]
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from formation_env.wrappers import CentralizedWrapper
+
+    venv = VecNormalize(DummyVecEnv([lambda: CentralizedWrapper("paper", max_cycles=5)]))
+    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=8, device="cpu", seed=0,
+                policy_kwargs=dict(net_arch=[8]))
+    return model, venv
+
+
+def _killed_in_child(stage, save, n):
+    """Run ``save()`` in a forked child with the kill hook at ``stage`` of its n-th save:
+    the child must die by SIGKILL there."""
+    pid = os.fork()
+    if pid == 0:  # the child: killed inside save(), or exits 3 if the hook never fired
+        try:
+            os.environ[checkpoints.KILL_HOOK] = f"{n}:{stage}"
+            save()
+        finally:
+            os._exit(3)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
+
+
+def _weights(model):
+    return {k: v.detach().clone().numpy() for k, v in model.policy.state_dict().items()}
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="POSIX fork")
+@pytest.mark.parametrize("same_steps", [False, True], ids=["newer", "finished-run-resumed"])
+@pytest.mark.parametrize("stage", CHECKPOINT_STAGES)
+def test_a_kill_at_any_checkpoint_write_point_leaves_a_loadable_checkpoint(
+        tmp_path, tiny_model, stage, same_steps):
+    """Issue 27, 3: resuming a finished run saved the same ``model_768.zip`` again, in place;
+    killed before ``latest.json``, every later resume failed (size differs from the record).
+    Now the second save writes new names: at every kill point ``latest.json`` names complete
+    files, and the next save succeeds and cleans up."""
+    from stable_baselines3 import PPO
+
+    model, venv = tiny_model
+    ckpt = tmp_path / "checkpoints"
+    model.num_timesteps = 768
+    first = checkpoints.save_checkpoint(ckpt, model, venv, tag="first")
+    before = _weights(model)
+    with torch_no_grad():
+        for p in model.policy.parameters():  # the resumed run's model differs
+            p.add_(0.5)
+    model.num_timesteps = 768 if same_steps else 1152
+    _killed_in_child(stage, lambda: checkpoints.save_checkpoint(ckpt, model, venv, tag="second"),
+                     checkpoints._checkpoints_started + 1)
+    info = checkpoints.read_latest(ckpt)  # sizes and SHA-256 match: a complete set
+    assert info["tag"] == ("second" if stage == "prune" else "first")
+    _, loaded, _ = checkpoints.load_checkpoint(ckpt, PPO, venv.venv, device="cpu")
+    expect = _weights(model) if stage == "prune" else before
+    assert all(np.array_equal(v, expect[k]) for k, v in _weights(loaded).items())
+    if stage != "prune":
+        assert info["model"] == first["model"] == "model_768.zip"
+    # the next save (the resumed run's next checkpoint) works and leaves only its own files
+    model.num_timesteps += 384
+    last = checkpoints.save_checkpoint(ckpt, model, venv, tag="third")
+    assert sorted(p.name for p in ckpt.iterdir()) == sorted(["latest.json", last["model"],
+                                                             last["vecnormalize"]])
+    assert checkpoints.read_latest(ckpt)["tag"] == "third"
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="POSIX fork")
+@pytest.mark.parametrize("stage", MODEL_DIR_STAGES)
+def test_a_kill_at_any_model_directory_write_point_leaves_the_previous_model(
+        tmp_path, tiny_model, stage):
+    from stable_baselines3 import PPO
+
+    model, venv = tiny_model
+    final = tmp_path / "final"
+    checkpoints.save_model_dir(final, model, dict(kind="test", tag="first"), vecnormalize=venv)
+    before = _weights(model)
+    with torch_no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.25)
+    _killed_in_child(stage, lambda: checkpoints.save_model_dir(
+        final, model, dict(kind="test", tag="second"), vecnormalize=venv),
+        checkpoints._model_dirs_started + 1)
+    cfg = checkpoints.read_json(final / "config.json")
+    assert cfg["tag"] == ("second" if stage == "dir:prune" else "first")
+    loaded = checkpoints.load_model_dir(PPO, final, env=venv)
+    expect = _weights(model) if stage == "dir:prune" else before
+    assert all(np.array_equal(v, expect[k]) for k, v in _weights(loaded).items())
+    vn = checkpoints.model_dir_policy(final)["vecnormalize_path"]
+    checkpoints.read_vecnormalize(vn, cfg["files"][vn.name], final / "config.json")
+    checkpoints.save_model_dir(final, model, dict(kind="test", tag="third"), vecnormalize=venv)
+    cfg = checkpoints.read_json(final / "config.json")
+    assert sorted(p.name for p in final.iterdir()) == sorted(["config.json", *cfg["files"]])
+
+
+def torch_no_grad():
+    import torch
+
+    return torch.no_grad()
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")
+@pytest.mark.parametrize("stage", ["latest", "dir:config"])
+def test_resuming_a_finished_run_killed_mid_save_stays_resumable(good_run, tmp_path, stage):
+    """The issue's reproducer: train, ``--resume`` the finished run with the kill hook in its
+    final checkpoint (or its final/ directory), then resume again: it works."""
+    out = tmp_path / "run"
+    shutil.copytree(good_run, out)
+    cmd = _script("train_residual.py", "--total-timesteps", ROLLOUT, "--out-dir", out,
+                  "--resume", *TINY)
+    proc = subprocess.run(cmd, env=_env(**{checkpoints.KILL_HOOK: f"1:{stage}"}),
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert checkpoints.read_latest(out / "checkpoints")["num_timesteps"] == ROLLOUT
+    evaluate.load_model(__import__("stable_baselines3").PPO, out / "final")
+    model = train_residual.main(["--total-timesteps", str(ROLLOUT), "--out-dir", str(out),
+                                 "--resume", *TINY])
+    assert model.num_timesteps == ROLLOUT
+    ckpt = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert len(ckpt) == 3 and "latest.json" in ckpt
+    assert len(list((out / "final").iterdir())) == 3  # config.json, policy, vecnormalize
+
+
+def test_a_second_run_on_one_out_dir_is_refused(tmp_path):
+    out = tmp_path / "run"
+    with checkpoints.run_lock(out):
+        with pytest.raises(CheckpointError, match=f"{out}: another training run \\(pid "
+                                                  f"{os.getpid()}\\) is using this --out-dir"):
+            train_residual.main(["--total-timesteps", "1", "--out-dir", str(out), *TINY])
+        with pytest.raises(CheckpointError, match="another training run"):
+            train_leader.main(["--total-timesteps", "1", "--out-dir", str(out)])
+    with checkpoints.run_lock(out):  # released: the next run goes ahead
+        pass
+
+
+def test_a_full_disk_names_the_file_and_keeps_the_last_checkpoint(tmp_path, tiny_model,
+                                                                  monkeypatch):
+    import errno
+
+    model, venv = tiny_model
+    ckpt = tmp_path / "checkpoints"
+    model.num_timesteps = 100
+    checkpoints.save_checkpoint(ckpt, model, venv)
+    before = sorted(p.name for p in ckpt.iterdir())
+    real = checkpoints._npz_writer
+
+    def full(vn):
+        def write(f):
+            real(vn)(f)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write
+
+    monkeypatch.setattr(checkpoints, "_npz_writer", full)
+    model.num_timesteps = 200
+    with pytest.raises(CheckpointError) as err:
+        checkpoints.save_checkpoint(ckpt, model, venv)
+    msg = str(err.value)
+    assert msg.startswith(f"{ckpt / 'vecnormalize_200.npz'}: cannot write: the disk is full")
+    assert f"{ckpt / 'latest.json'} still names" in msg
+    assert sorted(p.name for p in ckpt.iterdir()) == before  # the new model file removed too
+    assert checkpoints.read_latest(ckpt)["num_timesteps"] == 100
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX resource limits")
+def test_a_file_size_limit_names_the_file(tmp_path):
+    """A real ``RLIMIT_FSIZE`` (Python ignores SIGXFSZ, so the write fails with EFBIG)."""
+    code = ("import resource, sys; sys.path.insert(0, sys.argv[1]);"
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (1000, 1000));"
+            "from training import checkpoints;"
+            "checkpoints.atomic_write(sys.argv[2], lambda f: f.write(b'x' * 5000))")
+    target = tmp_path / "model_1.zip"
+    proc = subprocess.run([sys.executable, "-c", code, str(ROOT), str(target)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert f"CheckpointError: {target}: cannot write: over the file-size limit" in proc.stderr
+    assert list(tmp_path.iterdir()) == []

@@ -78,6 +78,8 @@ def smoke(out_dir: Path) -> dict:
     try:
         algo = T.build_config(args).build_algo()
         result = algo.train()
+        # every Ray process of the run is up (GCS, raylet, driver, env runner, agents)
+        report["listening"] = T.listening_sockets()
         er = result["env_runners"]
         report["env_steps"] = int(er["num_env_steps_sampled"])
         report["agent_steps"] = {a: int(v) for a, v in er["num_agent_steps_sampled"].items()}
@@ -131,6 +133,41 @@ def test_one_iteration_checkpoint_restore(tmp_path):
     assert report["max_diff_restored"] <= 1e-6
     assert report["max_diff_untrained"] > 1e-4  # and a fresh build does not (restore matters)
     assert report["actions_in_box"]
+    # issue 27, 2: with ray.init(address="local") alone, gcs_server, raylet, the driver and the
+    # workers listened on *:<port> and the runtime-env agent on the LAN address
+    listening = report["listening"]
+    assert {"gcs_server", "raylet"} <= {s["process"] for s in listening}, listening
+    exposed = [s for s in listening if not _loopback(s["address"])]
+    assert not exposed, exposed
+
+
+def _loopback(address):
+    import ipaddress
+
+    ip = ipaddress.ip_address(address)
+    return (ip.ipv4_mapped or ip).is_loopback if ip.version == 6 else ip.is_loopback
+
+
+def test_a_non_loopback_socket_is_refused(monkeypatch):
+    """The guard itself: a socket on all interfaces in the run's process tree stops it."""
+    import socket
+
+    from training import train_rllib as T
+
+    monkeypatch.setattr(T.ray.util, "get_node_ip_address", lambda: "127.0.0.1")
+    monkeypatch.setattr(T.ray, "shutdown", lambda: None)
+    T.check_loopback()  # nothing exposed yet
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert any(x["port"] == port and x["address"] == "0.0.0.0"
+                   for x in T.listening_sockets())
+        with pytest.raises(SystemExit, match=f"not private.*on 0.0.0.0:{port}"):
+            T.check_loopback()
+    monkeypatch.setattr(T.ray.util, "get_node_ip_address", lambda: "192.0.2.7")
+    with pytest.raises(SystemExit, match="node address 192.0.2.7"):
+        T.check_loopback()
 
 
 def test_cli_checkpoint_resume_evaluate(tmp_path):

@@ -10,11 +10,11 @@ Policies (``policy`` and ``--compare``):
   ``observer`` (plus disturbance-observer compensation), ``integral`` (plus integral action with
   anti-windup), each with the scenario's gains, or as ``tuned-reference``, ``tuned-observer``,
   ``tuned-integral`` with the gains ``python -m baselines.tune`` shipped for the scenario;
-* a residual model directory (``model.zip``, ``vecnormalize.npz``, ``config.json`` as written by
+* a residual model directory (``policy.npz``, ``vecnormalize.npz``, ``config.json`` as written by
   ``train_residual.py``): PPO residual on top of the reference controller;
 * ``specialist``, ``nearest_capable``, ``min_travel``: leader-choice rules on
   :class:`formation_env.wrappers.LeaderSelectWrapper` (the paper's rule is ``specialist``);
-* a leader model directory (``model.zip``, ``config.json`` from ``train_leader.py``).
+* a leader model directory (``policy.npz``, ``config.json`` from ``train_leader.py``).
 
 For each policy it runs episodes with seeds ``seed, seed + 1, ...`` (default: the held-out set
 of :data:`analysis.stats.SEEDS`, from 30000) and reports the mean and 95% interval (Student
@@ -75,12 +75,10 @@ def load_config(path) -> dict:
 
 
 def load_model(cls, model_dir, **kwargs):
-    """``model.zip`` of a model directory, checked against the size and SHA-256 recorded in
-    its ``config.json`` (if any) and for zip damage: a clear error naming the file."""
-    model_dir = Path(model_dir)
-    return checkpoints.load_model(cls, model_dir / "model.zip",
-                                  record=checkpoints.model_file_record(model_dir, "model.zip"),
-                                  recorded_in=model_dir / "config.json", **kwargs)
+    """The model of a data-only model directory (``policy.npz`` + ``config.json``), checked
+    against the sizes and SHA-256 recorded in its ``config.json``, nothing unpickled
+    (:func:`training.checkpoints.load_model_dir`): a clear error naming the file."""
+    return checkpoints.load_model_dir(cls, Path(model_dir), **kwargs)
 
 
 CONTROL_BASELINES = tuple(policies.CLASSICAL) + tuple(f"tuned-{p}" for p in policies.CLASSICAL)
@@ -96,12 +94,13 @@ def kind_of(policy: str) -> str:
     if policy in RULES:
         return "rule"
     path = Path(policy)
-    if path.is_dir() and not (path / "model.zip").exists():
-        raise checkpoints.CheckpointError(f"{path / 'model.zip'}: missing (policy {policy!r} is "
-                                          f"a directory but not a model directory)")
-    if not (path / "model.zip").exists():
+    if path.is_dir() and not checkpoints.is_model_dir(path):
+        raise checkpoints.CheckpointError(f"{path / 'config.json'}: missing or names no policy "
+                                          f"(policy {policy!r} is a directory but not a model "
+                                          f"directory)")
+    if not checkpoints.is_model_dir(path):
         raise ValueError(f"policy: {policy!r} is neither a baseline (reference, observer, "
-                         f"{', '.join(RULES)}) nor a model directory with model.zip")
+                         f"{', '.join(RULES)}) nor a model directory")
     return load_config(path).get("kind", "residual")
 
 
@@ -126,9 +125,10 @@ class ResidualModelPolicy:
         self.model = load_model(PPO, model_dir, device="cpu",
                                 observation_space=space_env.observation_space(agent),
                                 action_space=space_env.action_space(agent))
-        name = checkpoints.VECNORM_FILE
-        if not (model_dir / name).exists() and (model_dir / "vecnormalize.pkl").exists():
-            name = "vecnormalize.pkl"  # an earlier version's pickle: refused, with the fix
+        name = checkpoints.model_dir_policy(model_dir, cfg)["vecnormalize"]
+        if name is None:
+            raise checkpoints.CheckpointError(f"{model_dir / 'config.json'}: names no "
+                                              f"VecNormalize statistics")
         vn = checkpoints.read_vecnormalize(
             model_dir / name, record=checkpoints.model_file_record(model_dir, name, cfg),
             recorded_in=model_dir / "config.json")

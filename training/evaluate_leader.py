@@ -41,6 +41,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from training import checkpoints  # noqa: E402
+
 RULES = ("specialist", "nearest_capable", "min_travel", "min_reform_time")
 METRICS = ("reform_time", "completed", "collision", "formation_error", "return")
 
@@ -103,7 +105,7 @@ def paired(learned, rule, rng):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("models", nargs="*", help="model directories (model.zip inside)")
+    p.add_argument("models", nargs="*", help="model directories (policy.npz inside)")
     p.add_argument("--missions", type=int, default=200)
     p.add_argument("--first-seed", type=int, default=1_000_000)
     p.add_argument("--family", default="generated")
@@ -111,16 +113,21 @@ def main(argv=None):
     args = p.parse_args(argv)
     from formation_env.scenario import generate
 
+    fam = generate.family(args.family)
+    if fam is None:
+        raise ValueError(f"--family: expected one of {list(generate.FAMILIES)}")
     models = {}
     if args.models:
         from sb3_contrib import MaskablePPO
 
-        for path in args.models:
-            models[Path(path).name] = MaskablePPO.load(Path(path) / "model.zip", device="cpu")
+        from formation_env.wrappers import LeaderSelectVecEnv
+
+        spaces = LeaderSelectVecEnv(fam.draw(args.first_seed), 1)
+        for path in args.models:  # data only: nothing from the directory is unpickled or run
+            models[Path(path).name] = checkpoints.load_model_dir(
+                MaskablePPO, path, observation_space=spaces.single_observation_space,
+                action_space=spaces.single_action_space)
     policies = list(RULES) + list(models)
-    fam = generate.family(args.family)
-    if fam is None:
-        raise ValueError(f"--family: expected one of {list(generate.FAMILIES)}")
     start = time.time()
     rows = []
     for k in range(args.missions):
@@ -173,4 +180,4 @@ def format_tables(summary, comparisons, n):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(checkpoints.run_cli(main))

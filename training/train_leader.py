@@ -85,6 +85,11 @@ def make_vec_env(scenario, num_envs, seed, max_cycles):
 
 def main(argv=None):
     args = parse_args(argv)
+    with checkpoints.run_lock(args.out_dir):  # one run per --out-dir
+        return train(args)
+
+
+def train(args):
     out = Path(args.out_dir)
     ckpt_dir = out / "checkpoints"
     checkpoints.refuse_overwrite(ckpt_dir, args.resume, args.overwrite)

@@ -232,6 +232,11 @@ def save_final(model, venv, directory: Path, args: Args, extra: dict):
 
 def main(argv=None):
     args = parse_args(argv)
+    with checkpoints.run_lock(args.out_dir):  # one run per --out-dir
+        return train(args)
+
+
+def train(args):
     out = Path(args.out_dir)
     ckpt_dir = out / "checkpoints"
     checkpoints.refuse_overwrite(ckpt_dir, args.resume, args.overwrite)

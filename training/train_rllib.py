@@ -41,6 +41,7 @@ import json
 import logging
 import math
 import os
+import socket
 import sys
 import time
 import warnings
@@ -212,20 +213,135 @@ def own_policy(agent_id, episode, **kwargs):
 # --- Ray and the algorithm -----------------------------------------------------------------------
 
 
+# A local Ray binds its gRPC servers (GCS, raylets, driver, workers) to the node's IP address,
+# which Ray picks as the machine's network address unless "Ray clusters" are disabled (the
+# Windows / macOS default): then it is 127.0.0.1 and Ray binds only the loopback.  Set in the
+# environment so that every Ray process started from this one inherits it.
+LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+# Ray's token authentication (Ray >= 2.5x): every gRPC call needs the token Ray keeps in
+# ~/.ray/auth_token (created on first use), so other users of this machine cannot use the
+# loopback ports either.  An explicit RAY_AUTH_MODE in the environment is respected.
+AUTH_ENV = {"RAY_AUTH_MODE": "token"}
+
+
 def init_ray(args: Args):
-    """A private local Ray ("local": never a stray cluster named by /tmp/ray), or a cluster."""
+    """A private local Ray ("local": never a stray cluster named by /tmp/ray) bound to the
+    loopback only, with token authentication, or a cluster (``--address``: the explicit
+    opt-in to the network; see docs/scaling.md for what it exposes).  A local Ray that would
+    listen on anything but the loopback is shut down and refused (:func:`check_loopback`)."""
     runtime_env = {"env_vars": dict(QUIET_ENV)}
     if not args.address.startswith("ray://"):  # Ray Client sends runtime_env as JSON
         runtime_env["worker_process_setup_hook"] = quiet_logs
     if args.ship_code:
         runtime_env["py_modules"] = [os.path.dirname(formation_env.__file__)]
     local = not args.address
+    if local:
+        os.environ.update(LOOPBACK_ENV)
+        for k, v in AUTH_ENV.items():
+            os.environ.setdefault(k, v)
+        try:  # read when Ray is imported: this process needs it too
+            from ray._private import ray_constants
+
+            ray_constants.ENABLE_RAY_CLUSTER = False
+        except ImportError:  # another Ray version: check_loopback decides
+            pass
+    elif os.environ.get("RAY_AUTH_MODE") != "token":
+        print("warning: connecting to a Ray cluster without token authentication "
+              "(RAY_AUTH_MODE=token on every node and here): anyone who reaches its ports can "
+              "run code on it; see docs/scaling.md", file=sys.stderr, flush=True)
     ray.init(address="local" if local else args.address,
              num_cpus=(args.num_cpus or None) if local else None,
              include_dashboard=False, logging_level=logging.ERROR, runtime_env=runtime_env,
              ignore_reinit_error=True)
     quiet_logs()
+    if local:
+        check_loopback()
     register_env(ENV_NAME, env_creator)  # before building (or restoring) an algorithm
+
+
+def _process_tree(root: int) -> list[int]:
+    children = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            children.setdefault(int(stat[stat.rindex(")") + 2:].split()[1]), []).append(int(d))
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        todo += children.get(pid, [])
+    return out
+
+
+def _address(hex_address: str, v6: bool) -> tuple[str, int]:
+    ip, port = hex_address.split(":")
+    raw = bytes.fromhex(ip)
+    if v6:  # four host-order 32-bit words
+        raw = b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4))
+        return socket.inet_ntop(socket.AF_INET6, raw), int(port, 16)
+    return socket.inet_ntop(socket.AF_INET, raw[::-1]), int(port, 16)
+
+
+def listening_sockets(root: int | None = None) -> list[dict]:
+    """Every listening TCP socket and bound UDP socket of process ``root`` (default: this one)
+    and its descendants (Ray's GCS, raylet, workers): ``{address, port, pid, process}``, from
+    ``/proc`` (Linux; an empty list elsewhere)."""
+    if not Path("/proc/net/tcp").exists():
+        return []
+    owner = {}
+    for pid in _process_tree(os.getpid() if root is None else root):
+        try:
+            name = Path(f"/proc/{pid}/comm").read_text().strip()
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                owner[target[8:-1]] = (pid, name)
+    out = []
+    for table, v6, udp in (("tcp", False, False), ("tcp6", True, False), ("udp", False, True),
+                           ("udp6", True, True)):
+        try:
+            lines = Path(f"/proc/net/{table}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if f[9] in owner and (udp or f[3] == "0A"):  # 0A: LISTEN
+                address, port = _address(f[1], v6)
+                out.append(dict(address=address, port=port, pid=owner[f[9]][0],
+                                process=owner[f[9]][1], protocol=table))
+    return out
+
+
+def is_loopback(address: str) -> bool:
+    import ipaddress
+
+    ip = ipaddress.ip_address(address)
+    if ip.version == 6 and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return ip.is_loopback
+
+
+def check_loopback() -> None:
+    """Refuse (shut Ray down, then ``SystemExit``) a local Ray with a socket that is not on
+    the loopback, or a node address that is not 127.0.0.1."""
+    node_ip = ray.util.get_node_ip_address()
+    exposed = [s for s in listening_sockets() if not is_loopback(s["address"])]
+    if node_ip != "127.0.0.1" or exposed:
+        ray.shutdown()
+        shown = ", ".join(f"{s['process']} on {s['address']}:{s['port']}" for s in exposed[:5])
+        raise SystemExit(f"error: the local Ray is not private (node address {node_ip}"
+                         f"{'; listening: ' + shown if shown else ''}); refusing to train. "
+                         f"This Ray version ignores {list(LOOPBACK_ENV)}: see "
+                         f"docs/scaling.md (a cluster is an explicit --address)")
 
 
 def module_ids(args: Args) -> list[str]:
@@ -387,6 +503,8 @@ def main(argv=None) -> int:
     init_ray(args)
     try:
         algo = build_config(args).build_algo()
+        if not args.address:
+            check_loopback()  # the env runners and learner are up now too
         saved_at = None  # iteration of the newest checkpoint
         if args.resume:
             path = resolve_resume(args)
