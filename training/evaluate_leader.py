@@ -11,20 +11,29 @@ with overwhelming probability).  Every policy runs the same mission from the sam
 same robot order and seed), in one batched env (``LeaderSelectVecEnv``, one environment per
 policy); each policy's first episode is scored:
 
-* ``reform_time`` [s]: the mean over the episode's decisions of the time until the formation
-  error falls below 0.2 m and stays below it until the next zone entry (``settle_time``); a
-  decision whose formation never settles counts as its whole segment (censored: a lower bound
-  of the true time);
+* ``reform_time`` [s], the task's score (:mod:`formation_env.analysis.leader_score`): per
+  decision the time until the formation error falls below 0.2 m and stays below it until the
+  next zone entry (``settle_time``), a decision whose formation never settles counting as its
+  whole segment (censored: a lower bound) and one whose segment collides as the rest of the
+  episode; summed, over the switches the mission schedules;
+* ``unsettled``: the decisions that never re-formed (collisions included);
 * ``completed``: the path's end reached with no body overlap; ``collision``: a body overlap
   (it ends the episode); ``formation_error`` [m]: the step-weighted mean shape error;
   ``return``: the leader env's reward.
 
 Policies: ``specialist`` (the paper), ``nearest_capable``, ``min_travel`` (least total travel),
 ``min_reform_time`` (the classical assignment: Hungarian slots, the leader minimising the
-predicted re-formation time of the slowest robot), and each model directory given.  For every
-rule against the learned policy: the mean paired difference (learned - rule) with a 95%
-bootstrap interval (10,000 resamples of missions) and the Wilcoxon signed-rank p-value
-(``scipy.stats.wilcoxon``, zero differences dropped).
+predicted re-formation time of the slowest robot), and each model directory given.  The
+headroom (:mod:`formation_env.policies.leader_oracle`, each in its own single env from the
+same start): ``lookahead`` (each capable candidate simulated to the next decision, the best
+taken) and ``oracle`` (the best sequence of capable leaders for the whole mission, never worse
+than a rule); and ``best_rule``, per mission the rule with the lowest ``reform_time`` (its
+metrics).  ``gap_closed`` = (best single rule - policy) / (best single rule - oracle) on the
+mean ``reform_time``, the best single rule being the rule with the lowest mean.  For every rule
+(and ``best_rule``, ``lookahead``, ``oracle``) against each learned policy: the mean paired
+difference (learned - rule) with a 95% bootstrap interval (10,000 resamples of missions) and
+the Wilcoxon signed-rank p-value (``scipy.stats.wilcoxon``, zero differences dropped).
+``--no-oracle`` leaves the lookahead policies out.
 """
 
 from __future__ import annotations
@@ -42,48 +51,95 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 RULES = ("specialist", "nearest_capable", "min_travel", "min_reform_time")
-METRICS = ("reform_time", "completed", "collision", "formation_error", "return")
+ORACLES = {"lookahead": 1, "oracle": None}  # name: search horizon in decisions (None: all)
+METRICS = ("reform_time", "unsettled", "completed", "collision", "formation_error", "return")
+
+
+def _tally(venv):
+    from formation_env.analysis.leader_score import EpisodeTally, scheduled_switches
+
+    return EpisodeTally(scheduled_switches(venv.scenario), venv.max_cycles * venv.dt, venv.dt)
 
 
 def run_mission(scenario, seed, policies, models):
     """Each policy's first episode on ``scenario`` from the same start: a dict of metrics per
-    policy."""
+    policy (:meth:`EpisodeTally.result`).  A model sees the first columns of the observation,
+    as many as its observation space has (an observation with upcoming zones extends the
+    one without, ``LeaderSelectVecEnv(lookahead=...)``)."""
     from formation_env.wrappers import LeaderSelectVecEnv
 
     P = len(policies)
-    venv = LeaderSelectVecEnv(scenario, P)
+    sizes = {name: int(np.prod(m.observation_space.shape)) for name, m in models.items()}
+    venv = LeaderSelectVecEnv(scenario, P, lookahead=_lookahead_for(scenario, sizes))
     obs, infos = venv.reset(seed=[seed] * P)
-    acc = {name: dict(settle=[], steps=0, fe=0.0, ret=0.0, collision=False, done=False,
-                      completed=False) for name in policies}
-    while not all(a["done"] for a in acc.values()):
+    acc = {name: _tally(venv) for name in policies}
+    while not all(a.done for a in acc.values()):
         masks = venv.action_masks()
         actions = np.zeros(P, dtype=np.int64)
         for b, name in enumerate(policies):
             if name in RULES:
                 actions[b] = venv.rule_actions(name)[b]
             else:
-                a, _ = models[name].predict(obs[b], action_masks=masks[b], deterministic=True)
+                a, _ = models[name].predict(obs[b, :sizes[name]], action_masks=masks[b],
+                                            deterministic=True)
                 actions[b] = int(a)
+        start = venv.sim.time.copy()
         obs, reward, term, trunc, infos = venv.step(actions)
         for b, name in enumerate(policies):
-            a = acc[name]
-            if a["done"]:
-                continue
-            steps = int(infos["segment_steps"][b])
-            settle = infos["settle_time"][b]
-            a["settle"].append(steps * venv.dt if np.isnan(settle) else float(settle))
-            a["steps"] += steps
-            a["fe"] += float(infos["segment_formation_error"][b]) * steps
-            a["ret"] += float(reward[b])
-            a["collision"] |= bool(infos["collision"][b])
-            if term[b] or trunc[b]:
-                a["done"] = True
-                a["completed"] = bool(term[b]) and not a["collision"]
-    return {name: dict(reform_time=float(np.mean(a["settle"])), completed=float(a["completed"]),
-                       collision=float(a["collision"]),
-                       formation_error=a["fe"] / max(a["steps"], 1), decisions=len(a["settle"]),
-                       **{"return": a["ret"]})
-            for name, a in acc.items()}
+            if not acc[name].done:
+                acc[name].add(float(start[b]), reward[b], term[b], trunc[b],
+                              float(infos["settle_time"][b]), infos["segment_steps"][b],
+                              infos["segment_formation_error"][b], infos["collision"][b])
+    return {name: a.result() for name, a in acc.items()}
+
+
+def _lookahead_for(scenario, sizes):
+    """The ``lookahead`` whose observation is as long as the longest model's."""
+    from formation_env.core import spec
+
+    n, z, t = scenario.num_robots, len(scenario.zones), len(scenario.tasks)
+    base = spec.LeaderObservationLayout(n, z, t)
+    longest = max(sizes.values(), default=base.size)
+    for k in range(5):
+        if spec.LeaderObservationLayout(n, z, t, k).size == longest:
+            return k
+    raise ValueError(f"models: an observation of {longest} columns is no leader layout of "
+                     f"this family (v1: {base.size})")
+
+
+def run_oracles(scenario, seed, names=tuple(ORACLES)):
+    """The lookahead policies' first episodes on ``scenario`` from the same start as
+    :func:`run_mission`'s (a single env seeded ``seed``)."""
+    from formation_env.policies import leader_oracle
+    from formation_env.wrappers import LeaderSelectVecEnv
+
+    out = {}
+    for name in names:
+        venv = LeaderSelectVecEnv(scenario, 1, autoreset=False)
+        _, infos = venv.reset(seed=[seed])
+        tally = _tally(venv)
+        for r in leader_oracle.play(venv, infos, ORACLES[name]):
+            tally.add(r["decision_time"], r["reward"], r["terminated"], r["truncated"],
+                      r["settle_time"], r["segment_steps"], r["segment_formation_error"],
+                      r["collision"])
+        out[name] = tally.result()
+    return out
+
+
+def with_best_rule(row):
+    """``row`` (one mission's metrics per policy) with ``best_rule``: the metrics of the rule
+    with the lowest ``reform_time`` on this mission (the first in :data:`RULES` on a tie)."""
+    best = min(RULES, key=lambda r: row[r]["reform_time"])
+    return {**row, "best_rule": dict(row[best], rule=best)}
+
+
+def gap_closed(summary, name):
+    """(best single rule - ``name``) / (best single rule - oracle) on the mean reform_time."""
+    best = min(summary[r]["reform_time"]["mean"] for r in RULES)
+    if "oracle" not in summary:
+        return float("nan")
+    room = best - summary["oracle"]["reform_time"]["mean"]
+    return (best - summary[name]["reform_time"]["mean"]) / room if room > 0 else float("nan")
 
 
 def bootstrap_ci(x, rng, resamples=10_000):
@@ -108,6 +164,9 @@ def main(argv=None):
     p.add_argument("--first-seed", type=int, default=1_000_000)
     p.add_argument("--family", default="generated")
     p.add_argument("--out", default="")
+    p.add_argument("--no-oracle", action="store_true",
+                   help="leave out the lookahead and oracle policies (their search is the "
+                        "slowest part)")
     args = p.parse_args(argv)
     from formation_env.scenario import generate
 
@@ -118,6 +177,7 @@ def main(argv=None):
         for path in args.models:
             models[Path(path).name] = MaskablePPO.load(Path(path) / "model.zip", device="cpu")
     policies = list(RULES) + list(models)
+    oracles = () if args.no_oracle else tuple(ORACLES)
     fam = generate.family(args.family)
     if fam is None:
         raise ValueError(f"--family: expected one of {list(generate.FAMILIES)}")
@@ -125,18 +185,24 @@ def main(argv=None):
     rows = []
     for k in range(args.missions):
         seed = args.first_seed + k
-        rows.append(dict(seed=seed, **run_mission(fam.draw(seed), seed, policies, models)))
+        sc = fam.draw(seed)
+        row = run_mission(sc, seed, policies, models)
+        row.update(run_oracles(sc, seed, oracles))
+        rows.append(dict(seed=seed, **with_best_rule(row)))
     wall = time.time() - start
     rng = np.random.default_rng(0)
     summary = {}
-    for name in policies:
+    names = list(RULES) + ["best_rule", *oracles] + list(models)
+    for name in names:
         summary[name] = {}
         for m in METRICS:
             x = np.array([r[name][m] for r in rows])
             summary[name][m] = dict(mean=float(x.mean()), ci95=bootstrap_ci(x, rng))
+    for name in names:
+        summary[name]["gap_closed"] = gap_closed(summary, name)
     comparisons = {}
     for learned in models:
-        for rule in RULES:
+        for rule in list(RULES) + ["best_rule", *oracles]:
             comparisons[f"{learned} - {rule}"] = {
                 m: paired([r[learned][m] for r in rows], [r[rule][m] for r in rows], rng)
                 for m in METRICS}
@@ -154,12 +220,14 @@ def main(argv=None):
 
 
 def format_tables(summary, comparisons, n):
-    lines = [f"Per policy, mean [95% bootstrap interval] over {n} held-out missions:", "",
-             "| policy | " + " | ".join(METRICS) + " |", "|---" * (len(METRICS) + 1) + "|"]
+    lines = [f"Per policy, mean [95% bootstrap interval] over {n} held-out missions; gap_closed "
+             f"on reform_time (the score), from the best single rule (0) to the oracle (1):",
+             "", "| policy | " + " | ".join(METRICS) + " | gap_closed |",
+             "|---" * (len(METRICS) + 2) + "|"]
     for name, s in summary.items():
         cells = [f"{s[m]['mean']:.3f} [{s[m]['ci95'][0]:.3f}, {s[m]['ci95'][1]:.3f}]"
                  for m in METRICS]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {s['gap_closed']:.2f} |")
     if comparisons:
         lines += ["", "Paired differences (learned - rule): mean [95% bootstrap interval], "
                       "Wilcoxon p:", "",

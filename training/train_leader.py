@@ -60,6 +60,8 @@ class Args:
     eval_seed: int = 10_000
     torch_threads: int = 1
     progress: bool = True
+    lookahead: int = 0  # upcoming zones in the observation (LeaderSelectVecEnv(lookahead=...))
+    reward: str = "shaped"  # or "reform_time": minus each decision's cost in the task's score
 
 
 def parse_args(argv=None) -> Args:
@@ -73,13 +75,14 @@ def parse_args(argv=None) -> Args:
     return Args(**vars(p.parse_args(argv)))
 
 
-def make_vec_env(scenario, num_envs, seed, max_cycles):
+def make_vec_env(scenario, num_envs, seed, max_cycles, **env_kwargs):
     """The batched decision env as an SB3 ``VecEnv`` (``action_masks()``), with episode stats."""
     from stable_baselines3.common.vec_env import VecMonitor
 
     from formation_env.wrappers import LeaderSelectVecEnv
 
-    venv = LeaderSelectVecEnv(scenario, num_envs, seed=seed, max_cycles=max_cycles or None)
+    venv = LeaderSelectVecEnv(scenario, num_envs, seed=seed, max_cycles=max_cycles or None,
+                              **env_kwargs)
     return VecMonitor(venv.sb3())
 
 
@@ -103,7 +106,7 @@ def main(argv=None):
     steps_done = resume["num_timesteps"] if resume is not None else 0
     # fresh episodes after resuming
     venv = make_vec_env(args.scenario, args.num_envs, (args.seed + steps_done) * 1000,
-                        args.max_cycles)
+                        args.max_cycles, lookahead=args.lookahead, reward=args.reward)
     if resume is not None:
         venv.seed((args.seed + steps_done) * 1000)
         info, model, _ = checkpoints.load_checkpoint(ckpt_dir, MaskablePPO, venv, device="cpu",
@@ -133,7 +136,9 @@ def main(argv=None):
     wall = prior_wall + time.time() - t0
     checkpoints.save_checkpoint(ckpt_dir, model, **ckpt_extra())
     venv.close()
-    cfg = dict(kind="leader", scenario=args.scenario, wrapper={}, args=dataclasses.asdict(args),
+    cfg = dict(kind="leader", scenario=args.scenario,
+               wrapper=dict(lookahead=args.lookahead, reward=args.reward),
+               args=dataclasses.asdict(args),
                num_timesteps=int(model.num_timesteps), wall_time_s=wall)
     targets = [out / "final"] + ([Path(args.save_to)] if args.save_to else [])
     for d in targets:

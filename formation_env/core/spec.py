@@ -147,21 +147,40 @@ LEADER_CENTRE = slice(LEADER_COLUMN["centre_x"], LEADER_COLUMN["centre_y"] + 1)
 LEADER_SLOT = slice(LEADER_COLUMN["slot_x"], LEADER_COLUMN["slot_y"] + 1)
 
 
+# The upcoming zones (``lookahead`` > 0, ``formation_env/LeaderSelect-v1``): per upcoming zone
+# ``j`` (1 = the next), after the v1 columns, ``N`` capable flags, the task one-hot, then these.
+LEADER_UPCOMING = (
+    Field("exists", 1.0, "1 if the path enters a ``j``-th zone after this one"),
+    Field("time_to_entry", 100.0, "nominal seconds from now until its entry, over ``time_scale``"),
+)
+LEADER_UPCOMING_COLUMN = {f.name: k for k, f in enumerate(LEADER_UPCOMING)}
+
+
 class LeaderObservationLayout:
     """The leader env's observation: ``num_robots`` rows of :data:`LEADER_ROBOT`, flattened
-    robot-major, then the zone one-hot (``zones``) and the task one-hot (``tasks``)."""
+    robot-major, then the zone one-hot (``zones``) and the task one-hot (``tasks``); with
+    ``lookahead`` > 0, then per upcoming zone ``j`` one block (``upcoming[j]``): ``num_robots``
+    capable flags, the task one-hot, then the :data:`LEADER_UPCOMING` fields."""
 
-    def __init__(self, num_robots: int, num_zones: int, num_tasks: int):
+    def __init__(self, num_robots: int, num_zones: int, num_tasks: int, lookahead: int = 0):
         self.num_robots, self.num_zones, self.num_tasks = num_robots, num_zones, num_tasks
+        self.lookahead = lookahead
         self.robots = slice(0, LEADER_ROBOT_SIZE * num_robots)
         self.zones = slice(self.robots.stop, self.robots.stop + num_zones)
         self.tasks = slice(self.zones.stop, self.zones.stop + num_tasks)
-        self.size = self.tasks.stop
+        self.upcoming_size = num_robots + num_tasks + len(LEADER_UPCOMING)
+        self.upcoming = [slice(self.tasks.stop + j * self.upcoming_size,
+                               self.tasks.stop + (j + 1) * self.upcoming_size)
+                         for j in range(lookahead)]
+        self.size = self.tasks.stop + lookahead * self.upcoming_size
 
     @property
     def high(self) -> np.ndarray:
+        block = np.concatenate([np.ones(self.num_robots + self.num_tasks),
+                                [f.bound for f in LEADER_UPCOMING]])
         return np.concatenate([np.tile([f.bound for f in LEADER_ROBOT], self.num_robots),
-                               np.ones(self.num_zones + self.num_tasks)])
+                               np.ones(self.num_zones + self.num_tasks),
+                               np.tile(block, self.lookahead)])
 
     def robots_of(self, obs):
         """The per-robot rows of observations ``(..., size)`` as ``(..., N, 8)``."""
@@ -171,4 +190,9 @@ class LeaderObservationLayout:
     def columns(self) -> list[tuple[str, float]]:
         names = [(f"{f.name}_{i}", f.bound) for i in range(self.num_robots) for f in LEADER_ROBOT]
         names += [(f"zone_{k}", 1.0) for k in range(self.num_zones)]
-        return names + [(f"task_{k}", 1.0) for k in range(self.num_tasks)]
+        names += [(f"task_{k}", 1.0) for k in range(self.num_tasks)]
+        for j in range(1, self.lookahead + 1):
+            names += [(f"next{j}_capable_{i}", 1.0) for i in range(self.num_robots)]
+            names += [(f"next{j}_task_{k}", 1.0) for k in range(self.num_tasks)]
+            names += [(f"next{j}_{f.name}", f.bound) for f in LEADER_UPCOMING]
+        return names

@@ -43,6 +43,23 @@ x along the path), the fields of ``spec.LEADER_ROBOT``:
 
 then the one-hot of the zone entered (``Z``) and of its task (``T``).  All zero after the end.
 
+**Upcoming zones** (``lookahead=k``, ``formation_env/LeaderSelect-v1`` takes ``k = 2``; the
+default ``lookahead=0`` is the observation above, bit for bit): what a lookahead needs, appended
+per upcoming zone ``j = 1..k`` (1: the zone the path enters next, from
+:func:`formation_env.scenario.schema.zone_schedule`, the nominal entries along the path) as
+``spec.LeaderObservationLayout.upcoming[j - 1]``, ``N + T + 2`` columns:
+
+=================  ==========================================================================
+``capable_i``      1 if robot ``i`` has zone ``j``'s task (whom it could be led by), ``N``
+``task``           the one-hot of zone ``j``'s task, ``T``
+``exists``         1 if the path enters a ``j``-th zone after this one (else the block is 0)
+``time_to_entry``  nominal seconds from now until zone ``j``'s entry over ``time_scale`` (30 s),
+                   >= 0; for ``j = 1`` the time the group has to re-form in this zone
+=================  ==========================================================================
+
+Size ``8 N + Z + T + k (N + T + 2)``; ``spec.LeaderObservationLayout.columns()`` names every
+column with its bound.
+
 Reward
 ------
 Summed over the steps until the next decision (``dt`` each):
@@ -51,6 +68,11 @@ Summed over the steps until the next decision (``dt`` each):
 It rewards re-forming quickly and safely with the task led by a capable robot.  A collision
 ends the episode (when the scenario says so), which would otherwise save the remaining
 negative reward: ``w_collision`` (100) is larger than a whole episode's cost.
+
+With ``reward="reform_time"`` the reward of a decision is instead minus its cost in the task's
+score (:mod:`formation_env.analysis.leader_score`: the seconds until the group re-formed,
+the segment's length if it never did, the rest of the episode if it collided), so an episode's
+return is minus the score's total.
 
 Episode end
 -----------
@@ -75,6 +97,7 @@ The vector env gives each as a ``(B,)`` array (``capable (B, N)`` bool, ``candid
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import gymnasium as gym
@@ -83,8 +106,10 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 
 from formation_env import checks
+from formation_env.analysis import leader_score
 from formation_env.core import spec, zones
 from formation_env.scenario import Scenario, generate, load_scenario
+from formation_env.scenario.schema import zone_schedule
 
 try:
     from formation_env.backends.numba import segments as segment_kernels
@@ -97,6 +122,8 @@ RULES = zones.LEADER_RULES
 SEGMENT_KEYS = ("segment_steps", "segment_formation_error", "segment_final_formation_error",
                 "settle_time", "leader", "collision", "min_separation")
 RENDER_FPS = 2  # frames are decisions, seconds apart
+MAX_LOOKAHEAD = 4  # upcoming zones the observation can carry
+REWARDS = ("shaped", "reform_time")
 
 
 def _non_negative(name, value):
@@ -142,7 +169,8 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
     def __init__(self, scenario="six_robots", num_envs=8, seed=None, shuffle_robots=True,
                  start_jitter=0.0, heading_jitter=0.0, length_scale=5.0, settle_threshold=0.2,
                  safe_distance=1.0, w_formation=1.0, w_separation=5.0, w_task=1.0,
-                 w_collision=100.0, max_cycles=None, backend=None, autoreset=True, **overrides):
+                 w_collision=100.0, max_cycles=None, backend=None, autoreset=True, lookahead=0,
+                 time_scale=30.0, reward="shaped", **overrides):
         self.family = generate.family(scenario)
         if self.family is None and not isinstance(scenario, (str, Path, Scenario)):
             raise ValueError(f"scenario: expected a scenario name, path, Scenario or mission "
@@ -167,6 +195,16 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         if not (np.isreal(length_scale) and length_scale > 0):
             raise ValueError(f"length_scale: expected > 0, got {length_scale!r}")
         self.length_scale = float(length_scale)
+        if isinstance(lookahead, bool) or not isinstance(lookahead, (int, np.integer)) or not (
+                0 <= lookahead <= MAX_LOOKAHEAD):
+            raise ValueError(f"lookahead: expected an integer 0..{MAX_LOOKAHEAD} (upcoming zones "
+                             f"in the observation), got {lookahead!r}")
+        if not (np.isreal(time_scale) and np.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time_scale: expected a finite number > 0 [s], got {time_scale!r}")
+        self.lookahead, self.time_scale = int(lookahead), float(time_scale)
+        if reward not in REWARDS:
+            raise ValueError(f"reward: expected one of {list(REWARDS)}, got {reward!r}")
+        self.reward = reward
         self.w = {k: _non_negative(f"w_{k}", v) for k, v in (
             ("formation", w_formation), ("separation", w_separation), ("task", w_task),
             ("collision", w_collision))}
@@ -175,7 +213,8 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         sim = self.sim
         self.shuffle_robots, self.autoreset = bool(shuffle_robots), bool(autoreset)
         self.num_envs, self.num_robots = B, N = sim.num_envs, sim.num_robots
-        self.layout = spec.LeaderObservationLayout(N, len(sc.zones), len(sc.tasks))
+        self.layout = spec.LeaderObservationLayout(N, len(sc.zones), len(sc.tasks),
+                                                   self.lookahead)
         high = self.layout.high.astype(np.float32)
         self.single_observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.single_action_space = spaces.Discrete(N)
@@ -193,6 +232,9 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         self._travel = np.zeros((B, N, N))
         self._candidates = {r: np.full(B, -1, dtype=np.int64) for r in RULES}
         self._ended_once = np.zeros(B, dtype=bool)  # since this mission was drawn (a family)
+        # the upcoming zones of each pending decision (lookahead): index (-1: none), entry time
+        self._upcoming = np.full((B, self.lookahead), -1, dtype=np.int64)
+        self._upcoming_time = np.zeros((B, self.lookahead))
 
     def _load(self, scenario, num_envs):
         """Build the simulation (and controller) of ``scenario``."""
@@ -205,6 +247,7 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         self.sim.defer_plans = True
         self.scenario, self.dt = scenario, self.sim.dt
         self.policy = ReferencePolicy(self.sim, backend=self.sim.backend)
+        self.schedule = zone_schedule(scenario)  # the nominal zone entries (lookahead)
         self.max_cycles = scenario.max_steps if self._max_cycles is None else self._max_cycles
         self._sim_obs = None  # the simulation's observations (B, N, obs) for the controller
         # the compiled segment loop (segment_kernels) where it applies, else the Python loop
@@ -248,6 +291,32 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         for rule in RULES:
             self._candidates[rule][ids] = sim.rule_leaders(rule, ids, self._slot_pos[ids],
                                                            self._travel[ids].sum(-1))
+        if self.lookahead:
+            self._upcoming[ids], self._upcoming_time[ids] = self.upcoming_zones(ids)
+
+    def upcoming_zones(self, ids):
+        """``(zones, times)``, each ``(len(ids), lookahead)``: the zones the path enters after
+        the active zone of environments ``ids`` (-1 past the last) and the nominal time of each
+        entry (:func:`scenario.schema.zone_schedule`).  The active zone's place in the schedule
+        is its entry nearest in time to now, so a path that visits a zone twice is followed."""
+        zone_ids = np.array([z for z, _ in self.schedule], dtype=np.int64)
+        times = np.array([t for _, t in self.schedule])
+        L = self.lookahead
+        out, at = np.full((len(ids), L), -1, dtype=np.int64), np.zeros((len(ids), L))
+        for k, b in enumerate(ids):
+            here = np.flatnonzero(zone_ids == self.sim.active_zone[b])
+            if not len(here):
+                continue
+            pos = int(here[np.argmin(np.abs(times[here] - self.sim.time[b]))])
+            nxt = zone_ids[pos + 1:pos + 1 + L]
+            out[k, :len(nxt)], at[k, :len(nxt)] = nxt, times[pos + 1:pos + 1 + L]
+        return out, at
+
+    def clone(self):
+        """An independent copy of this env in its current state (``copy.deepcopy``): stepping
+        it gives the numbers this env would give, and leaves this one as it is (the lookahead
+        oracle, :mod:`formation_env.policies.leader_oracle`)."""
+        return copy.deepcopy(self)
 
     def _observations(self):
         """``(B, size)`` float32: the decision observations (zero where none pends)."""
@@ -275,8 +344,27 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
             zone = sim.active_zone[ids]
             out[ids, self.layout.zones.start + zone] = 1.0
             out[ids, self.layout.tasks.start + sim.zone_task[zone]] = 1.0
+            self._upcoming_observations(out, ids)
         high = self.single_observation_space.high
         return np.clip(out, -high, high).astype(np.float32)
+
+    def _upcoming_observations(self, out, ids):
+        """Fill the upcoming zones' blocks (``lookahead``) of observations ``out[ids]``."""
+        if not self.lookahead:
+            return
+        sim, N, T = self.sim, self.num_robots, len(self.scenario.tasks)
+        capable = self.scenario.capable()
+        col = spec.LEADER_UPCOMING_COLUMN
+        for j, block in enumerate(self.layout.upcoming):
+            zone = self._upcoming[ids, j]
+            there = zone >= 0
+            rows = np.zeros((len(ids), self.layout.upcoming_size))
+            rows[there, :N] = capable[zone[there]]
+            rows[np.flatnonzero(there), N + sim.zone_task[zone[there]]] = 1.0
+            rows[there, N + T + col["exists"]] = 1.0
+            wait = np.maximum(self._upcoming_time[ids, j] - sim.time[ids], 0.0)
+            rows[there, N + T + col["time_to_entry"]] = wait[there] / self.time_scale
+            out[ids, block] = rows
 
     # --- driving ---------------------------------------------------------------------------------
 
@@ -480,7 +568,13 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
             self.sim.assign_leader(ids, a[ids])
             self._refresh(ids)
         self._pending[:] = False
+        decided_at = self.sim.time.copy()
         reward, terminated, truncated, seg = self._drive(pend)
+        if self.reward == "reform_time":  # minus the task's score's cost of each decision
+            cost = leader_score.switch_cost(seg["settle_time"], seg["segment_steps"] * self.dt,
+                                            seg["collision"],
+                                            self.max_cycles * self.dt - decided_at)
+            reward = np.where(pend, -cost, 0.0)
         # an episode that ended before any decision ends now, with the flag of how it ended
         terminated[~pend], truncated[~pend] = self._early_end[~pend].T
         done = terminated | truncated

@@ -42,6 +42,7 @@ import dataclasses
 
 import numpy as np
 
+from formation_env.core import formation
 from formation_env.scenario import Scenario, parse_scenario
 
 TASKS = ("survey", "sampling", "manipulation", "transport", "inspection", "mapping", "welding",
@@ -88,9 +89,17 @@ def _choices(name, value, allowed):
 def generate_raw(seed: int, num_robots=DEFAULTS["num_robots"], num_zones=DEFAULTS["num_zones"],
                  num_tasks=DEFAULTS["num_tasks"], skill_share=DEFAULTS["skill_share"],
                  speed=DEFAULTS["speed"], zone_depth=DEFAULTS["zone_depth"],
-                 spacing=DEFAULTS["spacing"], layouts=LAYOUTS, shapes=SHAPES) -> dict:
+                 spacing=DEFAULTS["spacing"], layouts=LAYOUTS, shapes=SHAPES,
+                 slot_gap=None) -> dict:
     """The raw scenario mapping (as a TOML file would give it) of mission ``seed``; each range
-    is one value or ``[low, high]`` drawn uniformly (integers inclusive)."""
+    is one value or ``[low, high]`` drawn uniformly (integers inclusive).
+
+    ``slot_gap`` [m]: the least distance between two slots of a zone's shape; a zone whose drawn
+    spacing gives less has both its spacings scaled up to it (rounded up to the centimetre).
+    None (default): the spacing as drawn, which can put neighbouring slots inside the
+    repulsion range (2.4 m), where the potential field holds the robots off their slots (a
+    steady formation error of about 1 m that never settles: docs/results.md, section 4).
+    The draws are the same either way, so a mission differs only in its spacings."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
@@ -102,6 +111,9 @@ def generate_raw(seed: int, num_robots=DEFAULTS["num_robots"], num_zones=DEFAULT
     d_lo, d_hi = _interval("zone_depth", zone_depth, MIN_ZONE_DEPTH, 100.0, False)
     p_lo, p_hi = _interval("spacing", spacing, 1.5, 4.0, False)
     layouts, shapes = _choices("layouts", layouts, LAYOUTS), _choices("shapes", shapes, SHAPES)
+    if slot_gap is not None and (isinstance(slot_gap, bool) or not isinstance(
+            slot_gap, (int, float, np.number)) or not 0.0 < slot_gap <= 4.0):
+        raise ValueError(f"slot_gap: expected None or a number in (0, 4] m, got {slot_gap!r}")
 
     n = int(rng.integers(n_lo, n_hi + 1))
     z = int(rng.integers(z_lo, z_hi + 1))
@@ -147,6 +159,8 @@ def generate_raw(seed: int, num_robots=DEFAULTS["num_robots"], num_zones=DEFAULT
     floor = min(p_lo + 0.1 * (n - 4), p_hi)
     zone_spacing = [[round(float(rng.uniform(floor, p_hi)), 2),
                      round(float(rng.uniform(floor, p_hi)), 2)] for _ in range(z)]
+    if slot_gap is not None:
+        zone_spacing = [_widened(sh, n, sp, slot_gap) for sh, sp in zip(zone_shapes, zone_spacing)]
     v = round(float(rng.uniform(v_lo, v_hi)), 3)
     # the widest flank of any zone's shape: half the robots side by side
     flank = max(((n - 1 + 1) // 2) * sp[1] for sp in zone_spacing)
@@ -169,6 +183,16 @@ def generate_raw(seed: int, num_robots=DEFAULTS["num_robots"], num_zones=DEFAULT
                             f"{path['type']} path), tasks {', '.join(tasks)}.",
                 dt=0.05, model=dict(torque_limit=10.0), control=dict(CONTROL), path=path,
                 robots=robots, zones=zone_list)
+
+
+def _widened(shape, n, spacing, gap):
+    """``spacing`` scaled up so that no two slots of ``shape`` are closer than ``gap``."""
+    off = formation.shape_offsets(shape, n, spacing)
+    dist = np.linalg.norm(off[:, None] - off[None], axis=-1)
+    closest = dist[np.triu_indices(n, 1)].min()
+    if closest >= gap:
+        return spacing
+    return [float(np.ceil(100 * x * gap / closest) / 100) for x in spacing]
 
 
 def _strip(rng, depth, speed, kind, flank):
@@ -289,7 +313,13 @@ class MissionFamily:
         return verified(self.raw, seed, f"{self.name} mission {seed}", verify)
 
 
-FAMILIES = {"generated": MissionFamily()}
+# the repulsion range (CONTROL) plus 0.2 m: neighbouring slots outside the potential field
+SPACED_GAP = CONTROL["repulsion_range"] + 0.2
+FAMILIES = {"generated": MissionFamily(),
+            # the same draws, every zone's slots at least SPACED_GAP apart, so that every
+            # re-formation can settle (docs/results.md, section 4)
+            "generated_spaced": MissionFamily(name="generated_spaced",
+                                              ranges=(("slot_gap", SPACED_GAP),))}
 
 
 def family(scenario) -> MissionFamily | None:

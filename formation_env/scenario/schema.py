@@ -704,20 +704,21 @@ class Scenario:
         return s
 
 
-def _check_path_visits_zones(s: Scenario, path, at: At):
-    """Every zone must hold the formation's nominal centre at some time along the path: the
-    centroid of the robots' reference points (eq 27), each ``d`` ahead of its slot's axle, in
-    the shape the formation has when it gets there, the shape of the last zone it entered (at
-    first, the zone holding the path's start, else the shape before any zone)."""
+def zone_schedule(s: Scenario, path=None) -> list[tuple[int, float]]:
+    """The zones the formation's nominal centre enters along the path, in order, with the time
+    of each entry: ``[(zone, t), ...]``, the first ``(zone, 0.0)`` if the path starts in one.
+    The nominal centre is the centroid of the robots' reference points (eq 27), each ``d``
+    ahead of its slot's axle, in the shape the formation has when it gets there, the shape of
+    the last zone it entered (at first, the zone holding the path's start, else the shape
+    before any zone); an entry is judged on the zones shrunk by ``control.switch_margin``, as
+    the simulation's switches are.  Raises ``OverflowError`` or ``FloatingPointError`` where
+    the path overflows."""
+    path = s.make_path() if path is None else path
     t = np.arange(0.0, s.episode_time + s.dt, s.dt)
-    try:
-        with np.errstate(over="raise", invalid="raise"):
-            frames = path(t)
-    except (OverflowError, FloatingPointError):
-        frames = [np.full(1, np.nan)]
+    with np.errstate(over="raise", invalid="raise"):
+        frames = path(t)
     if not all(np.isfinite(x).all() for x in frames):
-        at.key("path").fail("the path or its derivatives (the references' speed, acceleration, "
-                            "jerk) overflow along the episode: smaller speed, rate or size")
+        raise FloatingPointError("the path is not finite along the episode")
     p, p1 = frames[:2]
     heading = np.arctan2(p1[:, 1], p1[:, 0])
     ahead = s.model.d * np.stack([np.cos(heading), np.sin(heading)], -1)
@@ -728,17 +729,28 @@ def _check_path_visits_zones(s: Scenario, path, at: At):
     no_zone = len(s.zones)  # the row of the shape before any zone
     shape = int(zones.zone_of(p[0], rects))
     shape = no_zone if shape == zones.NO_ZONE else shape
-    visited, k = set(), 0
+    schedule, k = [], 0
     while k < len(t):
         here = zone_at[shape, k:]
         moves = np.flatnonzero((here != zones.NO_ZONE) & (here != shape))
         end = int(moves[0]) if len(moves) else len(here)
-        if (here[:end] == shape).any():
-            visited.add(shape)
-        if end == len(here) or len(visited) == len(s.zones):
+        if not schedule and shape != no_zone and (here[:end] == shape).any():
+            schedule.append((shape, 0.0))
+        if end == len(here):
             break
         shape, k = int(here[end]), k + end + 1  # entered: the centre is inside, in the old shape
-        visited.add(shape)
+        schedule.append((shape, float(t[k - 1])))
+    return schedule
+
+
+def _check_path_visits_zones(s: Scenario, path, at: At):
+    """Every zone must hold the formation's nominal centre at some time along the path
+    (:func:`zone_schedule`)."""
+    try:
+        visited = {z for z, _ in zone_schedule(s, path)}
+    except (OverflowError, FloatingPointError):
+        at.key("path").fail("the path or its derivatives (the references' speed, acceleration, "
+                            "jerk) overflow along the episode: smaller speed, rate or size")
     for i, z in enumerate(s.zones):
         if i not in visited:
             at.key(f"zones[{i}]").fail(f"the path never brings the formation's centre into zone "

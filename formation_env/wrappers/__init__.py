@@ -12,6 +12,7 @@
 
 Gymnasium ids (registered on ``import formation_env``; entry points are strings, so nothing is
 built until ``gymnasium.make``): ``formation_env/LeaderSelect-v0`` (six_robots),
+``formation_env/LeaderSelect-v1`` (six_robots, the next two zones in the observation),
 ``formation_env/Centralized-v0`` (paper) and ``formation_env/CentralizedResidual-v0``
 (paper_disturbed).  Keyword arguments of ``gymnasium.make`` go to the wrapper.
 """
@@ -28,6 +29,9 @@ from formation_env.wrappers.safety import (
 GYM_ENVS = {
     "formation_env/LeaderSelect-v0": ("formation_env.envs.leader_choice:LeaderSelectWrapper",
                                       {"env": "six_robots"}),
+    # v1: the observation carries the next two zones and their tasks (lookahead)
+    "formation_env/LeaderSelect-v1": ("formation_env.envs.leader_choice:LeaderSelectWrapper",
+                                      {"env": "six_robots", "lookahead": 2}),
     "formation_env/Centralized-v0": ("formation_env.wrappers.centralized:CentralizedWrapper",
                                      {"env": "paper"}),
     "formation_env/CentralizedResidual-v0": (
