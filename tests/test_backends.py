@@ -199,20 +199,25 @@ def test_zero_residual_reproduces_the_reference_policy_under_cbf(backend, featur
 def test_zero_residual_on_the_sb3_vec_env_under_cbf():
     pytest.importorskip("stable_baselines3")
     sc = load_scenario("paper", control={"safety": "cbf"})
-    plain = formation_env.make_sb3_vec_env(sc, num_envs=2, seed=0, max_cycles=150)
-    wrapped = ResidualWrapper(formation_env.make_sb3_vec_env(sc, num_envs=2, seed=0,
-                                                             max_cycles=150))
+    plain = formation_env.make_sb3_vec_env(sc, num_envs=2, seed=3, max_cycles=300)
+    wrapped = ResidualWrapper(formation_env.make_sb3_vec_env(sc, num_envs=2, seed=3,
+                                                             max_cycles=300))
     policy = formation_env.ReferencePolicy(plain)
     obs = plain.reset()
     wrapped.reset()
-    for _ in range(200):  # past an autoreset
+    filtered = 0
+    for _ in range(330):  # past an autoreset
         actions = policy.act(obs)
+        sim = plain.sim
+        sim.reference_torques()  # filtered under cbf: its record says where
+        filtered += int(sim.last_filter.intervened.sum())
         plain.step_async(actions)
         obs, rewards, dones, _ = plain.step_wait()
         wrapped.step_async(np.zeros((6, 2), np.float32))
         _, w_rewards, w_dones, _ = wrapped.step_wait()
         assert np.array_equal(rewards, w_rewards) and np.array_equal(dones, w_dones)
         assert plain.sim.state.tobytes() == wrapped.venv.sim.state.tobytes()
+    assert filtered > 0  # the filter acted on the way
 
 
 # --- (4) backend="numpy" runs no numba code ----------------------------------------------------

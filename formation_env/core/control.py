@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from formation_env.core import spec
 from formation_env.core.ops import elementwise, select, sequential_sum, sqrt
 from formation_env.core.robot import Plant
 
@@ -170,3 +171,21 @@ def reference_torque(e1, e2, s3, c3, v, w, ref, delta_b, delta_b_dot, mask, gain
     u_v, u_w = acceleration_command(vc, wc, vc_dot, wc_dot, v, w, force_b, force_b_rate, d,
                                     gains.K)
     return feedback_linearizing_torque(u_v, u_w, w, nominal)
+
+
+def controller_from_observation(obs, num_robots: int, num_tasks: int, gains: Gains,
+                                nominal: Plant):
+    """The paper's controller acting on observations alone: wheel torques ``(..., 2)`` [N m].
+
+    Neighbour rows hold ``R_i^T (P_j - P_i)`` and its world rate rotated, so ``P_i - P_j`` is
+    their negation.
+    """
+    obs = np.asarray(obs, dtype=float)
+    col = spec.OWN_COLUMN
+    v, w, e1, e2, s3, c3 = (obs[..., col[k]] for k in ("v", "omega", "e1", "e2", "sin_e3",
+                                                          "cos_e3"))
+    ref = tuple(np.moveaxis(obs[..., spec.REFERENCE_RATES], -1, 0))
+    blocks = spec.ObservationLayout(num_robots, num_tasks).neighbours_of(obs)
+    rel_pos, rel_vel = blocks[..., spec.RELATIVE_POSITION], blocks[..., spec.RELATIVE_VELOCITY]
+    mask = np.ones(rel_pos.shape[:-1], dtype=bool)
+    return reference_torque(e1, e2, s3, c3, v, w, ref, -rel_pos, -rel_vel, mask, gains, nominal)

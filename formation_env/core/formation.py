@@ -52,7 +52,7 @@ def _rotate(c, s, vec):
     return out
 
 
-def _rot(theta, vec):
+def rotated(theta, vec):
     """``R(theta) vec`` for planar vectors, ``theta`` broadcast against ``vec[..., 0]``."""
     theta = np.asarray(theta)
     return _rotate(np.cos(theta), np.sin(theta), vec)
@@ -135,7 +135,7 @@ class LemniscatePath:
         ]
         out = []
         for k, (x, y) in enumerate(derivs):
-            vec = _rot(self.rotation, a * w**k * np.stack([x, y], -1))
+            vec = rotated(self.rotation, a * w**k * np.stack([x, y], -1))
             out.append(vec + self.centre if k == 0 else vec)
         return tuple(out)
 

@@ -87,3 +87,18 @@ def episode_end(path_complete, collision, terminate_on_collision, steps, max_cyc
     steps and not terminated (at most one of them)."""
     terminated = path_complete | (terminate_on_collision & collision)
     return terminated, select(terminated, False, steps >= max_cycles)
+
+
+@elementwise
+def decision_cost(formation_error, min_separation, task_led, collision, w_formation,
+                  w_separation, w_task, w_collision, safe_distance, dt):
+    """One step's cost to the leader-choice env's coordinator (``envs/leader_choice.py``, its
+    docstring; the Python loop and the compiled segments both call this): ``dt (w_formation
+    fe + w_separation max(safe - sep, 0)^2 + w_task [task not led]) + w_collision
+    [collision]``."""
+    gap = np.maximum(safe_distance - min_separation, 0.0)
+    cost = w_formation * formation_error
+    cost = cost + w_separation * gap * gap
+    cost = cost + w_task * select(task_led, 0.0, 1.0)
+    cost = cost * dt
+    return cost + w_collision * select(collision, 1.0, 0.0)

@@ -182,11 +182,6 @@ def friction_force(v, w, viscous, coulomb, half_axle):
     return generalized_wheel_force(fr, fl, half_axle)
 
 
-def friction(v, w, plant: Plant):
-    """:func:`friction_force` of a :class:`Plant`."""
-    return friction_force(v, w, plant.viscous, plant.coulomb, plant.half_axle)
-
-
 @elementwise
 def wheel_force(t_right, t_left, wheel_radius, half_axle):
     """``Bbar tau = [(tau_r + tau_l) / r, R (tau_r - tau_l) / r]`` (eq 16)."""

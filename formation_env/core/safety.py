@@ -43,7 +43,8 @@ line, the vertices of each pair of lines) and keeping the nearest feasible one
 constraint (robots squeezed from two sides, or already inside ``D_s``), the fallback relaxes all
 of the robot's pair constraints by the least common margin that makes the QP feasible
 (bisection), so it still moves as near to safety as the torque limit allows, and the case is
-counted.  Pure batched numpy; the simulation and the wrapper only call :func:`filter_torque`.
+counted.  Batched numpy, with a compiled twin for the numba backend (``backends/numba/
+barrier.py``, equal to 1e-9); the simulation and the wrapper only call :func:`filter_torque`.
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ One slot per (environment, robot), slot ``b * N + i``, for parameter sharing: ev
 SB3 "environment" with the per-robot observation space ``Box(-bound, bound, (obs_dim,))`` and
 action space ``Box(-1, 1, (2,))``.  Written for stable-baselines3 2.x (SuperSuit's
 ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1`` break with SB3 2.9, see
-``docs/design.md``): ``seed``, ``reset``, ``step_async``/``step_wait``, ``get_attr``,
+``tests/test_supersuit.py``): ``seed``, ``reset``, ``step_async``/``step_wait``, ``get_attr``,
 ``set_attr``, ``env_method``, ``env_is_wrapped``, ``close``.  When an environment's episode
 ends, each of its ``N`` slots is done, with ``infos[slot]["terminal_observation"]`` (the
 observation before the autoreset) and ``infos[slot]["TimeLimit.truncated"]`` (``True`` for a

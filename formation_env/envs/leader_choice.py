@@ -63,8 +63,9 @@ reward 0 and the flag of how it ended.  ``LeaderSelectWrapper.step`` after the e
 Infos
 -----
 ``zone`` (the zone entered, awaiting the decision, or None), ``capable`` (robot indices),
-``candidates`` by rule (``specialist``, ``nearest_capable``, ``min_travel``: the leader each of
-:data:`formation_env.core.zones.LEADER_RULES` picks), ``time``, and for the segment just driven:
+``candidates`` by rule (``specialist``, ``nearest_capable``, ``min_travel``,
+``min_reform_time``: the leader each of :data:`formation_env.core.leadership.LEADER_RULES`
+picks), ``time``, and for the segment just driven:
 ``segment_steps``, ``segment_formation_error`` (mean), ``segment_final_formation_error`` (just
 before the next zone entry), ``settle_time`` (seconds from the switch until the formation error
 falls below ``settle_threshold`` and stays below it until the next zone entry or the end, as in
@@ -83,7 +84,9 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 
 from formation_env import checks
-from formation_env.core import spec, zones
+from formation_env.core import geometry, leadership, measures, spec
+from formation_env.core.simulation import Simulation
+from formation_env.policies import ReferencePolicy
 from formation_env.scenario import Scenario, generate, load_scenario
 
 try:
@@ -93,7 +96,7 @@ except ModuleNotFoundError as exc:  # numba is optional (the ``fast`` extra)
         raise
     segment_kernels = None
 
-RULES = zones.LEADER_RULES
+RULES = leadership.LEADER_RULES
 SEGMENT_KEYS = ("segment_steps", "segment_formation_error", "segment_final_formation_error",
                 "settle_time", "leader", "collision", "min_separation")
 RENDER_FPS = 2  # frames are decisions, seconds apart
@@ -129,7 +132,7 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
     Under planned re-formation (``control.reform = "planned"``) a zone entry's transition is
     planned once, for the leader chosen (``Simulation.defer_plans``): the observation, reward
     and infos at a decision do not depend on the plan, and the switch instant's offsets are the
-    same for any plan (``Simulation._hold_plans``), so the numbers are those of planning first
+    same for any plan (``Simulation.hold_plans``), so the numbers are those of planning first
     for the rule's leader, as a plain switch does (``tests/test_leader.py``).
 
     ``compiled_segments``: whether each segment between decisions is driven by one compiled
@@ -194,19 +197,21 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         self._candidates = {r: np.full(B, -1, dtype=np.int64) for r in RULES}
         self._ended_once = np.zeros(B, dtype=bool)  # since this mission was drawn (a family)
 
+    def reseed(self, seed):
+        """The seed of the next :meth:`reset` without one (an SB3 VecEnv's ``seed``)."""
+        self._seed, self._started = seed, False
+
     def _load(self, scenario, num_envs):
         """Build the simulation (and controller) of ``scenario``."""
-        from formation_env.core.simulation import Simulation
-        from formation_env.policies import ReferencePolicy
 
         self.sim = Simulation(scenario, num_envs, self._backend)
         # a zone entry's transition is planned once, for the leader chosen (assign_leader), not
-        # first for the rule's (the same numbers: Simulation._hold_plans)
+        # first for the rule's (the same numbers: Simulation.hold_plans)
         self.sim.defer_plans = True
         self.scenario, self.dt = scenario, self.sim.dt
         self.policy = ReferencePolicy(self.sim, backend=self.sim.backend)
         self.max_cycles = scenario.max_steps if self._max_cycles is None else self._max_cycles
-        self._sim_obs = None  # the simulation's observations (B, N, obs) for the controller
+        self.sim_obs = None  # the simulation's observations (B, N, obs) for the controller
         # the compiled segment loop (segment_kernels) where it applies, else the Python loop
         self.compiled_segments = segment_kernels is not None and segment_kernels.supports(
             self.sim, self.max_cycles)
@@ -293,13 +298,13 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
                  np.zeros(B, dtype=np.int64), np.full(B, -1, dtype=np.int64), np.full(B, np.nan),
                  np.full(B, np.inf), np.zeros(B, dtype=bool), np.zeros(B, dtype=bool),
                  np.zeros(B, dtype=bool))
-        status, zone = np.zeros(B, dtype=np.int64), np.full(B, zones.NO_ZONE, dtype=np.int64)
+        status, zone = np.zeros(B, dtype=np.int64), np.full(B, geometry.NO_ZONE, dtype=np.int64)
         no = np.zeros(B, dtype=bool)
         segment_kernels.drive(self, driving, no, stats, status, zone)
         entered = np.flatnonzero(status == segment_kernels.ENTERED)
         if len(entered):  # the switches, then the steps that entered, measured after them
             old_leaders = sim.leader[entered].copy()
-            sim._switch(entered, zone[entered])
+            sim.switch(entered, zone[entered])
             resume = np.zeros(B, dtype=bool)
             resume[entered] = True
             segment_kernels.drive(self, resume, resume, stats, status, zone)
@@ -314,7 +319,7 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         entered a zone and ended there (no decision follows), for the rule's leader: the
         simulation is left as a switch without deferral leaves it."""
         if len(ids) and self.sim.scenario.control.reform == "planned":
-            self.sim._plan_reform(ids)
+            self.sim.plan_reform(ids)
 
     def _segments(self, reward, fe_sum, steps, held_steps, last_above, final_fe, min_sep, hit,
                   terminated, truncated):
@@ -337,7 +342,7 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         final_fe, min_sep = np.full(B, np.nan), np.full(B, np.inf)
         hit, terminated, truncated = (np.zeros(B, dtype=bool) for _ in range(3))
         old_leaders = np.zeros(B, dtype=np.int64)
-        obs = self._sim_obs
+        obs = self.sim_obs
         thr, safe, torque_limit = self.settle_threshold, self.safe_distance, sim.torque_limit
         while driving.any():
             every = driving.all()
@@ -345,12 +350,9 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
             events = sim.step(action * torque_limit, None if every else driving)
             obs, m, _ = sim.evaluate(action)
             fe, sep = m["formation_error"], m["min_separation"]
-            gap = np.maximum(safe - sep, 0.0)
-            cost = w["formation"] * fe
-            cost += w["separation"] * gap * gap
-            cost += w["task"] * ~m["task_led"]
-            cost *= dt
-            cost += w["collision"] * m["collision"]
+            cost = measures.decision_cost(fe, sep, m["task_led"], m["collision"],
+                                          w["formation"], w["separation"], w["task"],
+                                          w["collision"], safe, dt)
             term, trunc = sim.episode_end(m, self.max_cycles)
             if not every:
                 term &= driving
@@ -382,14 +384,14 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
                 if len(entered):
                     self._decide(entered, old_leaders[entered])
                     driving[entered] = False
-        self._sim_obs = obs
+        self.sim_obs = obs
         return self._segments(reward, fe_sum, steps, held_steps, last_above, final_fe, min_sep,
                               hit, terminated, truncated)
 
     def _refresh(self, ids):
         """The controller's observations of environments ``ids`` after their state changed."""
         if len(ids):
-            self._sim_obs[ids] = self.sim.observations(self.sim.snapshot(ids))
+            self.sim_obs[ids] = self.sim.observations(self.sim.snapshot(ids))
 
     def _reset_envs(self, ids, seeds):
         """Reset environments ``ids`` (seeds: one int or None each) and drive each to its first
@@ -408,8 +410,8 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
                 poses[k, :, :2] += rng.uniform(-self.start_jitter, self.start_jitter, (N, 2))
                 poses[k, :, 2] += rng.uniform(-self.heading_jitter, self.heading_jitter, N)
             sim.reset(ids, seeds=seeds, poses=poses, robot_order=order)
-        if self._sim_obs is None:
-            self._sim_obs = sim.observations()
+        if self.sim_obs is None:
+            self.sim_obs = sim.observations()
         self._refresh(ids)
         self._pending[ids] = False
         self._over[ids] = False
@@ -545,6 +547,34 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
 _SB3_CLASS = None
 
 
+def drive_mission(scenario, seed: int = 0, shuffle: bool = False) -> dict:
+    """Drive ``scenario`` with the reference controller and the paper's ``specialist`` rule
+    (``shuffle``: the robots dealt to the start slots in a seeded random order):
+    ``completed`` (the path's end reached with no body overlap and every zone entered),
+    ``collision``, ``zones_entered`` (names), ``decisions``, ``steps``
+    (:func:`formation_env.scenario.generate.check_mission`)."""
+    start = Simulation(scenario, 1)  # the zone the formation starts in (no decision there)
+    start.reset(seeds=[seed])
+    entered = {start.zone_names[int(start.active_zone[0])]} - {None}
+    venv = LeaderSelectVecEnv(scenario, 1, shuffle_robots=shuffle, autoreset=False)
+    _, infos = venv.reset(seed=seed)
+    collision, done, decisions = False, False, 0
+    while not done:
+        if infos["zone"][0] is not None:
+            entered.add(infos["zone"][0])
+            decisions += 1
+        _, _, term, trunc, infos = venv.step(venv.rule_actions("specialist"))
+        done = bool(term[0] or trunc[0])
+        collision |= bool(infos["collision"][0])
+    complete = bool(venv.sim.time[0] >= scenario.episode_time - 1e-9)
+    return dict(completed=complete and not collision and len(entered) == len(scenario.zones),
+                collision=collision, zones_entered=sorted(entered), decisions=decisions,
+                steps=int(venv.sim.steps[0]))
+
+
+generate.register_mission_check(drive_mission)
+
+
 def _sb3_class():
     """The SB3 adapter, built on first use (stable-baselines3 is optional)."""
     global _SB3_CLASS
@@ -564,7 +594,7 @@ def _sb3_class():
             self._actions = None
 
         def seed(self, seed=None):
-            self.venv._seed, self.venv._started = seed, False
+            self.venv.reseed(seed)
             return [None if seed is None else seed + b for b in range(self.num_envs)]
 
         def reset(self):

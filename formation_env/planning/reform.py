@@ -27,10 +27,11 @@ batch: ``tests/test_reform.py`` replays plans recorded from the first, unbatched
 planner's loops are compiled (``backends/numba/planner.py``: :func:`stagger`, the choice
 among the candidates, and the bisection's curve and bounds, whose heading numpy's ``arctan2``
 decides where the compiled angle is within :data:`HEADING_MARGIN` of the bound) and compute a
-separation only as far as the choice needs it; the per-element reference point :func:`_point`
-and the bisection's curve :func:`_axis_curve` are the formulas of both forms, which give the
-same bits (tested on the recorded plans).  The simulation (``sim.py``) keeps the plan
-(``duration``, ``windows``, and a prior plan it waits for) and evaluates
+separation only as far as the choice needs it; the per-element reference point
+:func:`move_point` and the bisection's curve :func:`axis_curve` are the formulas of both
+forms, which give the same bits (tested on the recorded plans).  The simulation keeps the
+plan (``duration``, ``windows``, and a prior plan it waits for; ``planning/transitions.py``
+plans at a switch) and evaluates
 :func:`planned_offsets` (the ``ops.elementwise`` formula :func:`planned_axis`) every step,
 which both backends consume (``Simulation.slot_offsets``).
 """
@@ -42,7 +43,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from formation_env.core import control, formation, ops, zones
+from formation_env.core import control, formation, leadership, ops
 
 REFORMS = ("exchange", "blend", "planned")
 LONGITUDINAL, LATERAL = 0, 1
@@ -99,7 +100,7 @@ def bounds_from_model(speed, model, slot_speed=None, torque_share=0.3, min_speed
     * speeds: at least ``0.2 * slot_speed`` (each slot's own cruise, ``(E, N)``, slower than
       ``speed`` on the inside of a turn; ``speed`` by default) and at most ``1.8 * speed``
       (inside the targets ``>= 0`` and ``<= 2 speed``, leaving room for the tracking
-      transient); heading within 42 degrees of the formation (target 45);
+      transient); heading within :data:`MAX_HEADING` (40 degrees) of the formation;
     * turn rate: both wheels keep rolling forward at the slowest speed, ``|w| <= v_max / R``
       (``R`` the half axle), a kinematic bound of the model;
     * feed-forward torque: ``torque_share`` of the torque limit per wheel (eq 19 of the
@@ -134,18 +135,6 @@ def _snap(x):
     return s, s1, s2, s3, integral
 
 
-def minimum_snap(sigma):
-    """``s = 35 sigma^4 - 84 sigma^5 + 70 sigma^6 - 20 sigma^7`` on [0, 1] (rest to rest, the
-    least integrated squared fourth derivative) and its first three derivatives in ``sigma``;
-    ``s', s'', s'''`` are zero at both ends, so ``s`` is C3 across them."""
-    return _snap(np.clip(sigma, 0.0, 1.0))[:4]
-
-
-def minimum_snap_integral(x):
-    """``int_0^x s`` of :func:`minimum_snap`: ``7 x^5 - 14 x^6 + 10 x^7 - 5/2 x^8``."""
-    return _snap(np.clip(x, 0.0, 1.0))[4]
-
-
 RAMP = 0.25  # fraction of a move spent speeding up (and as much slowing down)
 
 
@@ -171,19 +160,9 @@ def smooth_trapezoid(sigma, ramp=RAMP):
     over ``[1 - ramp, 1]`` (a double-S profile, Biagiotti and Melchiorri, "Trajectory Planning
     for Automatic Machines and Robots", Springer 2008, ch. 3).  Returns ``s`` and three
     derivatives in ``sigma``; all three vanish at both ends and ``s`` is C3.  Its peak rate is
-    ``1 / (1 - ramp)`` (1.33 at the default), against 2.19 for :func:`minimum_snap` alone, so
+    ``1 / (1 - ramp)`` (1.33 at the default), against 2.19 for the minimum-snap curve alone, so
     the same speed bound allows a move 1.6 times faster."""
     return _progress(np.asarray(sigma, dtype=float), ramp)
-
-
-def axis_profile(tau, windows):
-    """The per-axis progress ``s`` and its derivatives in ``tau`` (the fraction of the plan's
-    duration) for ``windows (..., N, 2, 2)`` = ``[axis, (begin, end)]``, each axis along
-    :func:`smooth_trapezoid` over its window; ``tau`` broadcasts against ``(..., N, 2)``."""
-    begin, end = windows[..., 0], windows[..., 1]
-    width = np.where(end > begin, end - begin, 1.0)  # unset windows (no plan): any width
-    s, s1, s2, s3 = smooth_trapezoid((tau - begin) / width)
-    return s, s1 / width, s2 / (width * width), s3 / (width * width * width)
 
 
 @ops.elementwise(inline=False)
@@ -243,10 +222,10 @@ def move_time_bound(delta, speed, v_min, v_max, max_heading):
 
 def assign_slots(cost, leader, leader_slot):
     """The slots ``(N,)`` that minimise the sum of squared move times ``cost (N robots, N
-    slots)`` (:func:`zones.hungarian_slots`), robot ``leader`` kept in ``leader_slot`` (the
+    slots)`` (:func:`leadership.hungarian_slots`), robot ``leader`` kept in ``leader_slot`` (the
     leader rule's choice).  Squares favour several short moves over one long one: the slowest
     move sets the transition's length."""
-    return zones.hungarian_slots(cost ** 2, leader, leader_slot)
+    return leadership.hungarian_slots(cost ** 2, leader, leader_slot)
 
 
 BALANCED = ("longitudinal_then_lateral", "lateral_then_longitudinal")  # after PATTERNS
@@ -275,9 +254,9 @@ def _pattern_windows(start, target, speed=None, bounds=None):
 
 
 @ops.elementwise(inline=False)
-def _axis_curve(start, target, begin, end, tau):
+def axis_curve(start, target, begin, end, tau):
     """One axis of :func:`_curve` (per element): the offset from ``start`` to ``target`` at
-    fraction ``tau`` of the plan, the axis moving over ``[begin, end]`` (:func:`axis_profile`),
+    fraction ``tau`` of the plan, the axis moving over ``[begin, end]`` (:func:`smooth_trapezoid`),
     and the duration-free rates ``s1 gap, s2 gap, s3 gap`` (``s_k`` the progress's rates in
     ``tau``, ``gap = target - start``)."""
     width = ops.select(end > begin, end - begin, 1.0)  # unset windows (no plan): any width
@@ -290,9 +269,9 @@ def _axis_curve(start, target, begin, end, tau):
 def _curve(start, target, windows, tau, base, turn):
     """The duration-free part of :func:`reference_profile`: the axle-midpoint curve ``c0``,
     the frame's own velocity there (``rigid``) and the rates ``(g1, g2, g3) = (s1, s2, s3) gap``
-    (:func:`_axis_curve`); the curve's rates are ``rigid + g1 / T``, ``g2 / T^2`` and
+    (:func:`axis_curve`); the curve's rates are ``rigid + g1 / T``, ``g2 / T^2`` and
     ``g3 / T^3``.  (``reform_kernels.curve`` is its compiled form.)"""
-    c0, g1, g2, g3 = _axis_curve(start, target, windows[..., 0], windows[..., 1],
+    c0, g1, g2, g3 = axis_curve(start, target, windows[..., 0], windows[..., 1],
                                  tau[..., None])
     rigid = base + 0.0 * c0
     if turn is not None:
@@ -318,13 +297,13 @@ def reference_profile(start, target, windows, T, base, d, tau, turn=None):
 
 
 @ops.elementwise(inline=False)
-def _point(sx, sy, tx, ty, x0, x1, y0, y1, T, bx, by, w, turning, tau, d):
+def move_point(sx, sy, tx, ty, x0, x1, y0, y1, T, bx, by, w, turning, tau, d):
     """One robot's reference point and axle midpoint ``(px, py, cx, cy)`` at fraction ``tau``
     of its plan of duration ``T`` from offset ``(sx, sy)`` to ``(tx, ty)``, its axes moving
     over the windows ``[x0, x1]`` and ``[y0, y1]``, the frame moving at ``(bx, by)`` and, if
     ``turning``, turning at ``w``: :func:`reference_profile`'s pose (the same numbers, per
     element; :func:`_reference_points` on arrays, the compiled planner per robot)."""
-    wx = ops.select(x1 > x0, x1 - x0, 1.0)  # (axis_profile: unset windows, any width)
+    wx = ops.select(x1 > x0, x1 - x0, 1.0)  # unset windows (no plan): any width
     wy = ops.select(y1 > y0, y1 - y0, 1.0)
     s_x, r_x, _, _ = _progress((tau - x0) / wx, RAMP)
     s_y, r_y, _, _ = _progress((tau - y0) / wy, RAMP)
@@ -342,9 +321,9 @@ def _point(sx, sy, tx, ty, x0, x1, y0, y1, T, bx, by, w, turning, tau, d):
 
 def _reference_points(start, target, windows, T, base, d, tau, turn=None):
     """``(point, c0)``: the reference points ``pose[..., :2]`` of :func:`reference_profile`
-    (the same numbers) and the axle-midpoint curve, without the rates (:func:`_point`)."""
+    (the same numbers) and the axle-midpoint curve, without the rates (:func:`move_point`)."""
     w = 0.0 if turn is None else np.asarray(turn, dtype=float)[..., None]
-    px, py, cx, cy = _point(start[..., 0], start[..., 1], target[..., 0], target[..., 1],
+    px, py, cx, cy = move_point(start[..., 0], start[..., 1], target[..., 0], target[..., 1],
                             windows[..., 0, 0], windows[..., 0, 1], windows[..., 1, 0],
                             windows[..., 1, 1], T, base[..., 0], base[..., 1], w,
                             turn is not None, tau, d)
@@ -395,7 +374,7 @@ def _feasible_compiled(rigid, frame, rates, Tn, bounds, nominal):
            for f in (bounds.v_min, bounds.v_max, bounds.max_turn_rate)]
     n = nominal
     status = np.zeros(U, dtype=np.int8)
-    _kernels.run(_kernels._bounds_held, U, *flat, Tn, Tn**2, Tn**3, *per,
+    _kernels.run(_kernels.bounds_held, U, *flat, Tn, Tn**2, Tn**3, *per,
                  float(bounds.max_torque), float(n.mbar_v), float(n.mbar_w),
                  float(n.coriolis), float(n.wheel_radius), float(n.half_axle),
                  float(bounds.max_heading), HEADING_MARGIN, _coarse_first(G), status)
@@ -453,7 +432,7 @@ def stagger(start, target, windows, move, base, d, clearance, turn=None, samples
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (start, target, windows, move,
                                                               base, turns)]
     if compiled and _kernels is not None and all(np.isfinite(a).all() for a in arrays):
-        _kernels.run(_kernels._stagger, R, *arrays, turn is not None, float(d),
+        _kernels.run(_kernels.stagger, R, *arrays, turn is not None, float(d),
                      float(clearance), int(samples), DELAYS, np.array(SEGMENT),
                      _coarse_first(samples), delay)
         return delay
@@ -711,7 +690,7 @@ def _curve_of_moves(start, target, windows, base, turn, compiled=True):
         _, rigid, rates = _curve(start, target, windows, GRID[:, None, None], base, turn)
         return rigid, rates
     out = [np.empty((len(GRID), U, 1, 2)) for _ in range(4)]
-    _kernels.run(_kernels._curve, U, *arrays, np.ascontiguousarray(turns), turn is not None,
+    _kernels.run(_kernels.curve, U, *arrays, np.ascontiguousarray(turns), turn is not None,
                  GRID, *out)
     return out[0], tuple(out[1:])
 
@@ -755,7 +734,7 @@ def _choose(start, target, windows, duration, total, base, bounds, d, turn, comp
     least = np.broadcast_to(np.asarray(bounds.min_clearance, dtype=float), (E,))
     best, separation = np.zeros(E, dtype=np.int64), np.full((C, E), np.nan)
     *arrays, turns = arrays
-    _kernels.run(_kernels._choose, E, *arrays, turns, turn is not None, float(d), GRID,
+    _kernels.run(_kernels.choose, E, *arrays, turns, turn is not None, float(d), GRID,
                  np.array(SEGMENT), _coarse_first(len(GRID)), np.ascontiguousarray(clearance),
                  np.ascontiguousarray(least), best, separation)
     rest = np.flatnonzero(best < 0)  # every candidate's separation computed: as numpy chooses
@@ -764,9 +743,13 @@ def _choose(start, target, windows, duration, total, base, bounds, d, turn, comp
     return best, separation[best, np.arange(E)]
 
 
-try:  # the compiled loops of stagger and of the choice (numba, the ``fast`` extra)
-    from formation_env.backends.numba import planner as _kernels
-except ModuleNotFoundError as exc:
-    if exc.name.partition(".")[0] not in ("numba", "llvmlite"):
-        raise
-    _kernels = None
+# the compiled loops (backends/numba/planner.py), set by use_compiled_loops; None: numpy only
+_kernels = None
+
+
+def use_compiled_loops(loops) -> None:
+    """Plan with the compiled loops ``loops`` (the module ``backends/numba/planner.py``, which
+    the numba backend hands in when numba is installed; None: numpy only) wherever ``compiled``
+    is not False.  The planner does not import them itself: they import it."""
+    global _kernels
+    _kernels = loops

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from formation_env.core import control, spec
-from formation_env.core.simulation import controller_from_observation
+from formation_env.core.control import controller_from_observation
 from formation_env.scenario import Scenario, load_scenario
 
 
@@ -86,11 +86,12 @@ class ReferencePolicy:
 
         self._source = env
         self._cached = None  # (scenario, parameters) of the last scenario seen
-        self._params()  # fail early on a wrong argument
+        self.parameters()  # fail early on a wrong argument
         # "numba": the compiled twin (kernels.reference_actions), the same numbers bit for bit
         self.backend = choose_backend(backend)
 
-    def _params(self):
+    def parameters(self):
+        """``(controller parameters, observation size, torque_limit)`` of the current scenario."""
         scenario = scenario_of(self._source)
         if self._cached is None or self._cached[0] is not scenario:
             num_tasks = len(scenario.tasks)
@@ -102,7 +103,7 @@ class ReferencePolicy:
 
     def act(self, obs) -> np.ndarray:
         """Normalised actions ``(..., 2)`` float32 for observations ``(..., obs_dim)``."""
-        params, size, torque_limit = self._params()
+        params, size, torque_limit = self.parameters()
         obs = np.asarray(obs)
         if obs.ndim == 0 or obs.shape[-1] != size:
             raise ValueError(f"obs: expected observations of length {size} in the last axis, "
@@ -194,7 +195,7 @@ class DisturbanceObserverPolicy(_StatefulPolicy):
         self.gain, self.alpha = float(gain), float(alpha)
 
     def act(self, obs) -> np.ndarray:
-        params, size, torque_limit = self._params()
+        params, size, torque_limit = self.parameters()
         obs = np.asarray(obs, dtype=np.float64)
         if obs.ndim < 2 or obs.shape[-1] != size:
             raise ValueError(f"obs: expected observations (..., N, {size}), got {obs.shape}")
@@ -252,7 +253,7 @@ class IntegralPolicy(_StatefulPolicy):
         return np.stack([vc + force[..., 0] - v, wc + force[..., 1] / d - w], -1)
 
     def act(self, obs) -> np.ndarray:
-        params, size, torque_limit = self._params()
+        params, size, torque_limit = self.parameters()
         obs = np.asarray(obs, dtype=np.float64)
         if obs.ndim < 2 or obs.shape[-1] != size:
             raise ValueError(f"obs: expected observations (..., N, {size}), got {obs.shape}")

@@ -300,28 +300,23 @@ def family(scenario) -> MissionFamily | None:
     return FAMILIES.get(scenario) if isinstance(scenario, str) else None
 
 
+_MISSION_CHECK = []  # the check (envs/leader_choice.py's drive_mission), registered on import
+
+
+def register_mission_check(check) -> None:
+    """Set the function :func:`check_mission` calls: the env layer drives a mission with the
+    reference controller (``envs/leader_choice.py`` registers its ``drive_mission`` when
+    imported, as ``import formation_env`` does), so this layer imports no env."""
+    _MISSION_CHECK[:] = [check]
+
+
 def check_mission(scenario, seed: int = 0, shuffle: bool = False) -> dict:
     """Drive ``scenario`` with the reference controller and the paper's ``specialist`` rule
     (``shuffle``: the robots dealt to the start slots in a seeded random order):
     ``completed`` (the path's end reached with no body overlap and every zone entered),
-    ``collision``, ``zones_entered`` (names), ``decisions``, ``steps``."""
-    from formation_env.core.simulation import Simulation
-    from formation_env.envs.leader_choice import LeaderSelectVecEnv
-
-    start = Simulation(scenario, 1)  # the zone the formation starts in (no decision there)
-    start.reset(seeds=[seed])
-    entered = {start.zone_names[int(start.active_zone[0])]} - {None}
-    venv = LeaderSelectVecEnv(scenario, 1, shuffle_robots=shuffle, autoreset=False)
-    _, infos = venv.reset(seed=seed)
-    collision, done, decisions = False, False, 0
-    while not done:
-        if infos["zone"][0] is not None:
-            entered.add(infos["zone"][0])
-            decisions += 1
-        _, _, term, trunc, infos = venv.step(venv.rule_actions("specialist"))
-        done = bool(term[0] or trunc[0])
-        collision |= bool(infos["collision"][0])
-    complete = bool(venv.sim.time[0] >= scenario.episode_time - 1e-9)
-    return dict(completed=complete and not collision and len(entered) == len(scenario.zones),
-                collision=collision, zones_entered=sorted(entered), decisions=decisions,
-                steps=int(venv.sim.steps[0]))
+    ``collision``, ``zones_entered`` (names), ``decisions``, ``steps``
+    (:func:`formation_env.envs.leader_choice.drive_mission`)."""
+    if not _MISSION_CHECK:
+        raise RuntimeError("check_mission: import formation_env first (its env layer drives "
+                           "the mission)")
+    return _MISSION_CHECK[0](scenario, seed, shuffle)

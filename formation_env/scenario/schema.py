@@ -723,7 +723,7 @@ def _check_path_visits_zones(s: Scenario, path, at: At):
     ahead = s.model.d * np.stack([np.cos(heading), np.sin(heading)], -1)
     rects = np.array([z.rect for z in s.zones])
     mean = s.zone_offsets().mean(1)  # (Z + 1, 2): the centre's offset in each shape
-    centres = p + ahead + formation._rot(heading[None], mean[:, None])  # (Z + 1, T, 2)
+    centres = p + ahead + formation.rotated(heading[None], mean[:, None])  # (Z + 1, T, 2)
     zone_at = zones.zone_of(centres, rects, s.control.switch_margin)  # per shape and time
     no_zone = len(s.zones)  # the row of the shape before any zone
     shape = int(zones.zone_of(p[0], rects))

@@ -52,7 +52,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from formation_env import checks
 from formation_env.core import control, spec
-from formation_env.core.simulation import controller_from_observation
+from formation_env.core.control import controller_from_observation
 from formation_env.policies import barrier_filtered, scenario_of
 
 FEATURES = ("reference", "disturbance", "integral")
@@ -267,10 +267,91 @@ class ResidualWrapper(abc.ABC):  # noqa: B024 (abstract only to register virtual
 
     def __new__(cls, env, scale=DEFAULT_SCALE, features=FEATURES, **kwargs):
         if _is_vec_env(env):
-            from formation_env.adapters.sb3 import ResidualVecEnv  # imports SB3
-
-            return ResidualVecEnv(env, scale=scale, features=features, **kwargs)
+            return vec_env_class()(env, scale=scale, features=features, **kwargs)
         return ResidualParallelEnv(env, scale=scale, features=features, **kwargs)
 
 
 ResidualWrapper.register(ResidualParallelEnv)
+
+
+def _scenario_of_vec(venv):
+    for source in (venv, getattr(venv, "unwrapped", None), getattr(venv, "sim", None)):
+        if source is None:
+            continue
+        try:
+            return scenario_of(source)
+        except ValueError:
+            pass
+    try:
+        return scenario_of(venv.get_attr("scenario", [0])[0])
+    except Exception as exc:  # noqa: BLE001
+        raise ValueError("venv: cannot find the scenario of this VecEnv; pass scenario=") from exc
+
+
+_VEC_ENV_CLASS = []  # the class, built once (SB3 is imported only then)
+
+
+def vec_env_class():
+    """:class:`formation_env.adapters.sb3.ResidualVecEnv`: the residual wrapper on an SB3
+    ``VecEnv`` of robot slots (see ``adapters/sb3.py``), built on first use (it subclasses
+    SB3's ``VecEnvWrapper``, so this imports stable-baselines3)."""
+    if _VEC_ENV_CLASS:
+        return _VEC_ENV_CLASS[0]
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class ResidualVecEnv(VecEnvWrapper):
+        """Residual actions on an SB3 ``VecEnv`` whose slots are robots (``adapters/sb3.py``)."""
+
+        def __init__(self, venv, scale=DEFAULT_SCALE, features=FEATURES, scenario=None,
+                     disturbance_filter=0.5, integral_leak=5.0, observer_gain=0.0):
+            self.scenario = (scenario_of(scenario) if scenario is not None
+                             else _scenario_of_vec(venv))
+            self.core = ResidualCore(self.scenario, venv.num_envs, scale, features,
+                                     disturbance_filter, integral_leak, observer_gain, venv)
+            base = venv.observation_space
+            low, high = self.core.observation_bounds(base.low, base.high)
+            super().__init__(venv, observation_space=spaces.Box(low, high, dtype=np.float32),
+                             action_space=spaces.Box(-1.0, 1.0, (2,), dtype=np.float32))
+            self._obs = None
+
+        @property
+        def scale(self):
+            return self.core.scale
+
+        def reset(self):
+            obs = self.venv.reset()
+            self.core.reset_state()
+            self._obs = np.asarray(obs)
+            return self.core.observe(self._obs)
+
+        def step_async(self, actions):
+            if self._obs is None:
+                raise ValueError("step_async: call reset() first")
+            # (slots, 2) finite residuals, refused before the features move on
+            residual = checks.slot_actions(actions, self.num_envs, "actions")
+            act = self.core.action(self._obs, residual)
+            self.venv.step_async(act)
+
+        def step_wait(self):
+            obs, rewards, dones, infos = self.venv.step_wait()
+            obs = np.asarray(obs)
+            done = np.flatnonzero(dones)
+            current = obs.copy()
+            for i in done:
+                current[i] = infos[i]["terminal_observation"]
+            aug = self.core.observe(current, update=True, stale=done)
+            if done.size:
+                self.core.reset_state(done)
+                fresh = self.core.observe(obs, update=False)
+                for i in done:
+                    infos[i]["terminal_observation"] = aug[i].copy()
+                aug = fresh
+            self._obs = obs
+            return aug, rewards, dones, infos
+
+    # pickled by its public path
+    ResidualVecEnv.__module__, ResidualVecEnv.__qualname__ = "formation_env.adapters.sb3", (
+        "ResidualVecEnv")
+    ResidualWrapper.register(ResidualVecEnv)
+    _VEC_ENV_CLASS.append(ResidualVecEnv)
+    return ResidualVecEnv

@@ -16,7 +16,7 @@ _PACKAGE = Path(__file__).resolve().parents[2]  # formation_env/
 # every module a compiled function of step.py, segments.py, planner.py or barrier.py calls
 # (barrier.py calls none: its own file keys its cache)
 FORMULA_SOURCES = ("core/ops.py", "core/robot.py", "core/control.py", "core/formation.py",
-                   "core/zones.py", "core/measures.py", "core/spec.py", "planning/reform.py",
+                   "core/geometry.py", "core/measures.py", "core/spec.py", "planning/reform.py",
                    "backends/numba/step.py")
 FORMULAS = int.from_bytes(hashlib.sha256(b"".join(
     (_PACKAGE / name).read_bytes() for name in FORMULA_SOURCES)).digest()[:7], "little")

@@ -4,11 +4,12 @@ the choice among :func:`formation_env.planning.reform.plan`'s candidates and the
 (``tests/test_reform.py`` replays the recorded plans through both).
 
 Nothing here is a formula: a robot's reference point and axle midpoint are
-:func:`formation_env.planning.reform._point` and the bisection's curve ``reform._axis_curve`` (the
-``ops.elementwise`` formulas the numpy forms evaluate on arrays), the points between them are
-``c0 + f (point - c0)`` for ``f`` in :data:`reform.SEGMENT`, distances are compared squared
-(``0 + dx^2 + dy^2``, the numpy forms' order) and the square root comes after the least (sqrt
-being rounded correctly and monotone), so the loops give the numpy forms' numbers in any order;
+:func:`formation_env.planning.reform.move_point` and the bisection's curve
+``reform.axis_curve`` (the ``ops.elementwise`` formulas the numpy forms evaluate on arrays),
+the points between them are ``c0 + f (point - c0)`` for ``f`` in :data:`reform.SEGMENT`,
+distances are compared squared (``0 + dx^2 + dy^2``, the numpy forms' order) and the square
+root comes after the least (sqrt being rounded correctly and monotone), so the loops give the
+numpy forms' numbers in any order;
 the bounds are ``formation.reference_rates`` and ``control.wheel_torques``.  What the loops add
 is work left undone: a candidate's least distance is computed only until it is known to be
 below the clearance where only that matters (the planner's choice is the clear candidate of
@@ -29,8 +30,6 @@ The inputs must be finite (``reform`` checks, else plans with numpy).
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
@@ -40,7 +39,7 @@ from formation_env.backends.numba import step as kernels
 from formation_env.core import control, formation
 from formation_env.planning import reform
 
-_point, _axis_curve = reform._point, reform._axis_curve
+_point, _axis_curve = reform.move_point, reform.axis_curve
 
 
 @numba.njit(nogil=True, inline="always")
@@ -403,7 +402,7 @@ def _make(digest):
         """``reform._curve`` of the moves ``rows`` over ``grid`` (``start, target, base
         (U, 2)``, ``windows (U, 4)`` = ``[axis, (begin, end)]``, ``turn (U,)``): the frame's
         velocity ``rigid`` and the rates ``g1, g2, g3`` into ``(G, U, 1, 2)``
-        (:func:`reform._axis_curve` per axis)."""
+        (:func:`reform.axis_curve` per axis)."""
         assert digest
         for u in rows:
             for g in range(grid.shape[0]):
@@ -425,21 +424,13 @@ def _make(digest):
 
 
 # closures over the formulas' one digest (backends/numba/__init__.py), as kernels' drivers are
-_stagger, _choose, _bounds_held, _curve = _make(FORMULAS)
-_pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the rows
+stagger, choose, bounds_held, curve = _make(FORMULAS)
 
 
 def run(kernel, count, *args):
-    """``kernel(rows, *args)`` for rows ``0 .. count - 1``, in shares over
-    :func:`kernels.threads` Python threads (the loops release the GIL; each row is computed by
-    one thread, so the bits are the same for any count), serially in a forked process or for
-    few rows."""
-    global _pool
-    threads = 1 if kernels._forked else min(kernels.threads(), count // 4)
-    if threads <= 1:
-        return kernel(np.arange(count), *args)
-    if _pool is None or _pool[0] != os.getpid() or _pool[1]._max_workers < threads:
-        _pool = os.getpid(), ThreadPoolExecutor(threads, thread_name_prefix="reform")
+    """``kernel(rows, *args)`` for rows ``0 .. count - 1``, in shares over threads
+    (``kernels.run_shares``; each row is computed by one thread, so the bits are the same for
+    any count), in one call for few rows."""
+    threads = kernels.workers(count // 4)
     every = np.arange(count)
-    for done in [_pool[1].submit(kernel, every[k::threads], *args) for k in range(threads)]:
-        done.result()
+    kernels.run_shares(kernel, [every[k::threads] for k in range(threads)], *args)

@@ -2,11 +2,11 @@
 call.
 
 One call of :func:`drive` runs, for every driving environment, the paper's controller
-(``kernels.reference_actions``), the plant and the zone tests (``kernels._advance_envs``, the
-step of ``Simulation.step``), the evaluation (``kernels._evaluate_envs``, that of
+(``kernels.reference_actions``), the plant and the zone tests (``kernels.advance_envs``, the
+step of ``Simulation.step``), the evaluation (``kernels.evaluate_envs``, that of
 ``Simulation.evaluate``) and the segment's statistics, step after step, until the environment
 enters a zone or its episode ends; only then does it return to Python, where the switch
-(``Simulation._switch``), the decision and the plan set-up stay.  A second call resumes the
+(``Simulation.switch``), the decision and the plan set-up stay.  A second call resumes the
 environments that entered a zone: it evaluates their entering step after the switch, adds it to
 their statistics and stops (a decision, or the episode's end).
 
@@ -27,15 +27,12 @@ loop (the reference the tests compare with).
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numba
 import numpy as np
 
 from formation_env.backends.numba import FORMULAS
 from formation_env.backends.numba import step as kernels
-from formation_env.core import formation
+from formation_env.core import formation, measures
 from formation_env.planning import reform
 
 # statuses of an environment after drive()
@@ -49,7 +46,7 @@ def supports(sim, max_cycles) -> bool:
     ctl = sim.scenario.control
     if sim.backend != "numba" or ctl.safety == "cbf" or ctl.reform not in REFORMS:
         return False
-    frames, _ = sim._frame_table()
+    frames, _ = sim.frame_table()
     return len(frames) > max_cycles and frames.shape[0] > int(sim.steps.max())
 
 
@@ -76,7 +73,7 @@ def blend_inputs(sim):
     return np.stack(formation.blend_profile(elapsed, duration), -1), first
 
 
-@kernels._inline
+@kernels.inline
 def _planned(b, time, plan, prior, offsets, rate1, rate2, rate3):
     """``Simulation.slot_offsets`` of environment ``b`` (planned re-formation) into the
     buffers; whether it has rates (a transition under way)."""
@@ -129,7 +126,7 @@ def _make_drive(formulas):
         switch_zone, entered = np.empty(B, np.int64), np.zeros(B, np.bool_)
         # the evaluation writes its observations into the wrapper's own (obs), not a new array
         (_, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
-         formation_error, intrusion, task_led, path_complete) = kernels._evaluation_outputs(
+         formation_error, intrusion, task_led, path_complete) = kernels.evaluation_outputs(
             B, N, obs.shape[2])
         memo_flat = memo.reshape(3, B * N)
         advance_inputs = (state, memo_flat, torque, time, steps, active_zone, mbar_v, mbar_w,
@@ -153,9 +150,9 @@ def _make_drive(formulas):
                         for k in range(2):
                             action[b, i, k] = np.float64(act[i, k])
                             torque[b, i, k] = action[b, i, k] * torque_limit
-                    kernels._advance_envs(b, b + 1, advance_inputs, advance_constants,
+                    kernels.advance_envs(b, b + 1, advance_inputs, advance_constants,
                                           advance_outputs)
-                    if entered[b]:  # the switch is Python's (Simulation._switch)
+                    if entered[b]:  # the switch is Python's (Simulation.switch)
                         status[b], entry_zone[b] = ENTERED, switch_zone[b]
                         break
                 # Simulation.slot_offsets, then Simulation.evaluate
@@ -180,20 +177,15 @@ def _make_drive(formulas):
                 collision[b] = False
                 for i in range(N):
                     robot_collision[b, i] = False
-                kernels._evaluate_envs(
+                kernels.evaluate_envs(
                     b, b + 1, (state, memo_flat, frame_table, steps, offsets, rate1, rate2, rate3,
                                leader, active_zone, time, action),
                     (has_rates, d, zone_flags, task_led_table, low, high, body_gap, reach, path_end,
-                     terminate_on_collision), kernels._weights(weights), evaluate_outputs)
+                     terminate_on_collision), kernels.reward_weights(weights), evaluate_outputs)
                 # the segment's statistics (LeaderSelectVecEnv._drive's Python loop)
                 fe, sep = formation_error[b], min_separation[b]
-                gap = safe - sep
-                gap = gap if (gap >= 0.0 or gap != gap) else 0.0  # np.maximum(gap, 0.0)
-                cost = w_formation * fe
-                cost += w_separation * gap * gap
-                cost += w_task * (0.0 if task_led[b] else 1.0)
-                cost *= dt
-                cost += w_collision * (1.0 if collision[b] else 0.0)
+                cost = measures.decision_cost(fe, sep, task_led[b], collision[b], w_formation,
+                                              w_separation, w_task, w_collision, safe, dt)
                 term = path_complete[b] or (terminate_on_collision and collision[b])
                 trunc = not term and steps[b] >= max_cycles
                 ended = term or trunc
@@ -223,27 +215,22 @@ def _make_drive(formulas):
 # (error_model "numpy": a plan's division by a duration of 0, discarded by its select, is no error)
 # a closure over the formulas' one digest (backends/numba/__init__.py), as kernels' drivers are
 _drive = numba.njit(cache=True, nogil=True, error_model="numpy")(_make_drive(FORMULAS))
-_pool = None  # (pid, ThreadPoolExecutor): the threads that run shares of the environments
 
 
 def _run(driving, *args):
-    """:func:`_drive` of the environments ``driving``, in shares over :func:`kernels.threads`
-    Python threads (the loop releases the GIL; every environment is computed by one thread, so
-    the bits are the same for any count), serially in a forked process or for one env."""
-    global _pool
+    """:func:`_drive` of the environments ``driving``, in shares over threads
+    (``kernels.run_shares``; every environment is computed by one thread, so the bits are the
+    same for any count)."""
     ids = np.flatnonzero(driving)
-    count = 1 if kernels._forked else min(kernels.threads(), len(ids))
+    count = kernels.workers(len(ids))
     if count <= 1:
         return _drive(driving, *args)
-    if _pool is None or _pool[0] != os.getpid() or _pool[1]._max_workers < count:
-        _pool = os.getpid(), ThreadPoolExecutor(count, thread_name_prefix="segments")
     shares = []
     for k in range(count):  # interleaved: each share gets long and short segments alike
         share = np.zeros_like(driving)
         share[ids[k::count]] = True
         shares.append(share)
-    for done in [_pool[1].submit(_drive, share, *args) for share in shares]:
-        done.result()
+    kernels.run_shares(_drive, shares, *args)
 
 
 def drive(venv, driving, resume, stats, status, entry_zone):
@@ -253,25 +240,25 @@ def drive(venv, driving, resume, stats, status, entry_zone):
     and stop (``DECISION`` or ``ENDED``).  ``stats``: the segment's arrays, updated in place."""
     sim = venv.sim
     ctl = sim.scenario.control
-    params, _, torque_limit = venv.policy._params()
+    params, _, torque_limit = venv.policy.parameters()
     p, g = params["nominal"], params["gains"]
     controller = (params["num_robots"], params["num_tasks"], *map(float, g.k), *map(float, g.K),
                   float(g.repulsion_gain), float(g.repulsion_range), float(p.mbar_v),
                   float(p.mbar_w), float(p.coriolis), float(p.wheel_radius), float(p.half_axle),
                   float(p.d), float(torque_limit))
-    terms, plant = sim._plant_terms, sim.plant
+    terms, plant, engine = sim.plant_terms, sim.plant, sim.engine
     (d, zone_flags, task_led, high, _, body_gap, reach, path_end, weights,
-     terminate) = sim._evaluate_constants
+     terminate) = engine.evaluate_constants
     plan, prior = planned_inputs(sim)  # (the plans read only when planned)
-    frames, _ = sim._frame_table()
-    sim_arrays = (sim.state, sim._heading, venv._sim_obs, sim.time, sim.steps, sim.current_zone,
+    frames, _ = sim.frame_table()
+    sim_arrays = (sim.state, engine.heading, venv.sim_obs, sim.time, sim.steps, sim.current_zone,
                   sim.active_zone, sim.leader, plant.mbar_v, plant.mbar_w, plant.coriolis,
                   plant.viscous, plant.coulomb, sim.disturbance, frames, sim.offset_target)
     w = venv.w
     wrapper = (w["formation"], w["separation"], w["task"], w["collision"],
                venv.settle_threshold, venv.safe_distance, venv.dt, int(venv.max_cycles))
     _run(driving, resume, sim_arrays,
-           (terms["coriolis_on"], terms["friction_on"], *sim._advance_constants),
+           (terms["coriolis_on"], terms["friction_on"], *engine.advance_constants),
            (d, zone_flags, task_led, high, body_gap, reach, path_end, bool(terminate)), weights,
            controller, REFORMS.index(ctl.reform), plan, prior, blend_inputs(sim), wrapper, stats,
            status, entry_zone)

@@ -1,7 +1,7 @@
 """Compiled step (numba): loops over environments and robots around the numpy code's formulas.
 
 Every number of a step is defined once, by the per-element functions of ``robot.py``,
-``control.py``, ``formation.py``, ``zones.py`` and ``measures.py`` (``ops.elementwise``): the
+``control.py``, ``formation.py``, ``geometry.py`` and ``measures.py`` (``ops.elementwise``): the
 numpy backend calls them on whole arrays, and the loops below call the very same functions on
 one robot at a time, compiled by numba.  This module holds only what is not a formula: the
 loops, the memory layout, the memo of the headings' cosines and sines, and the sums over
@@ -26,9 +26,9 @@ digest of the formula modules' sources, which is part of numba's cache key.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
@@ -36,12 +36,13 @@ from llvmlite import ir
 from numba.extending import intrinsic
 
 from formation_env.backends.numba import FORMULAS
-from formation_env.core import control, formation, measures, ops, robot, spec, zones
+from formation_env.core import control, formation, geometry, measures, ops, robot, spec
+from formation_env.core.rng import next_double_address  # noqa: F401 (uniforms takes its value)
 
 # compiled into the drivers, never cached on their own (their cache would not see the formulas);
 # the per-chunk functions inlined, as their calls with many arrays cost reference counts
 _inner = numba.njit(nogil=True)
-_inline = numba.njit(nogil=True, inline="always")
+inline = numba.njit(nogil=True, inline="always")
 # observation columns (spec.py), as globals numba compiles in as constants
 (_V, _OMEGA, _E1, _E2, _SIN_E3, _COS_E3, _V_R, _OMEGA_R, _DV_R, _DOMEGA_R) = (
     spec.OWN_COLUMN[k] for k in ("v", "omega", "e1", "e2", "sin_e3", "cos_e3", "v_r", "omega_r",
@@ -85,9 +86,9 @@ def _cos_sin(memo, r, th):
 
 @_inner
 def _zone_of(cx, cy, bounds):
-    """``zones.zone_index`` of one point; ``bounds (4, Z)``."""
+    """``geometry.zone_index`` of one point; ``bounds (4, Z)``."""
     for z in range(bounds.shape[1]):
-        if zones.contains(cx, cy, bounds[0, z], bounds[1, z], bounds[2, z], bounds[3, z]):
+        if geometry.contains(cx, cy, bounds[0, z], bounds[1, z], bounds[2, z], bounds[3, z]):
             return z
     return -1
 
@@ -110,20 +111,20 @@ def _negative(a):
 
 
 @_inner
-def _weights(w):
+def reward_weights(w):
     """:class:`measures.RewardWeights` from its fields in an array (numba types a namedtuple
     argument in Python, ~9 us a call; an array in C)."""
     return measures.RewardWeights(w[0], w[1], w[2], w[3], w[4], w[5])
 
 
-assert len(measures.RewardWeights._fields) == 6  # the fields _weights reads
+assert len(measures.RewardWeights._fields) == 6  # the fields reward_weights reads
 
 
 # --- advance: Simulation.step --------------------------------------------------------------------
 
 
-@_inline
-def _advance_envs(first, stop, inputs, constants, outputs):
+@inline
+def advance_envs(first, stop, inputs, constants, outputs):
     """Environments ``first`` to ``stop - 1`` of :func:`advance` (its arguments packed in
     tuples: unpacked once per chunk of environments, not per environment)."""
     state, memo, torque, time, steps, active_zone, mbar_v, mbar_w, coriolis, viscous, coulomb, \
@@ -157,11 +158,11 @@ def _advance_envs(first, stop, inputs, constants, outputs):
             th = robot.wrap_angle(th)
             _cos_sin(memo, b * N + i, th)  # for evaluate and the next step
             out[b, i, 0], out[b, i, 1], out[b, i, 2], out[b, i, 3], out[b, i, 4] = x, y, th, v, w
-            # the sums of zones.formation_centre, in robot order (ops.sequential_sum)
+            # the sums of geometry.formation_centre, in robot order (ops.sequential_sum)
             sum_x, sum_y = (x, y) if i == 0 else (sum_x + x, sum_y + y)
         steps[b] += 1
         new_time[b] = steps[b] * dt
-        # Simulation._update_zones: zones.formation_centre (eq 27), zones.zone_index
+        # Simulation._update_zones: geometry.formation_centre (eq 27), geometry.zone_index
         cx, cy = sum_x / N, sum_y / N
         current[b] = _zone_of(cx, cy, zone_bounds)
         now = _zone_of(cx, cy, switch_bounds) if use_margin else current[b]
@@ -170,7 +171,7 @@ def _advance_envs(first, stop, inputs, constants, outputs):
 
 
 # the serial and the parallel kernel call it: compiled once, the same machine code
-_advance_chunk = _inner(_advance_envs.py_func)
+_advance_chunk = _inner(advance_envs.py_func)
 
 
 def _make_advance(parallel, formulas):
@@ -207,8 +208,8 @@ def _make_advance(parallel, formulas):
 # --- evaluate: Simulation.snapshot, observations, measurements and rewards -----------------------
 
 
-@_inline
-def _evaluate_envs(first, stop, inputs, constants, weights, outputs):
+@inline
+def evaluate_envs(first, stop, inputs, constants, weights, outputs):
     """Environments ``first`` to ``stop - 1`` of :func:`evaluate` (its arguments packed in
     tuples: unpacked once per chunk of environments, not per environment)."""
     (state, memo, frame_table, frame_rows, offsets, rate1, rate2, rate3, leader, active_zone,
@@ -332,9 +333,9 @@ def _evaluate_envs(first, stop, inputs, constants, weights, outputs):
 
 
 @_inner
-def _evaluation_outputs(B, N, obs_size):
-    """The arrays :func:`_evaluate_envs` writes for ``B`` environments of ``N`` robots, in the
-    order of its ``outputs``: observations (float32), rewards, then the ``sim.MEASUREMENTS``
+def evaluation_outputs(B, N, obs_size):
+    """The arrays :func:`evaluate_envs` writes for ``B`` environments of ``N`` robots, in the
+    order of its ``outputs``: observations (float32), rewards, then the ``backend.MEASUREMENTS``
     arrays (separations, min_separation, gaps, collision, robot_collision, tracking,
     formation_error, intrusion, task_led, path_complete)."""
     P = N * (N - 1) // 2
@@ -346,7 +347,7 @@ def _evaluation_outputs(B, N, obs_size):
 
 @_inner  # the serial and the parallel kernel call it: compiled once, the same machine code
 def _evaluate_chunk(first, stop, inputs, constants, weight_array, outputs):
-    _evaluate_envs(first, stop, inputs, constants, _weights(weight_array), outputs)
+    evaluate_envs(first, stop, inputs, constants, reward_weights(weight_array), outputs)
 
 
 def _make_evaluate(parallel, formulas):
@@ -358,15 +359,15 @@ def _make_evaluate(parallel, formulas):
         once.  ``frame_table[frame_rows]``: the packed :class:`formation.PathFrame` rows
         ``(B, 10 | 13)`` (13 on a curved path: with the turn rates); ``offsets (B, N, 2)``
         and, if ``has_rates``, their rates ``rate1``, ``rate2``, ``rate3 (B, N, 2)``;
-        ``weight_array``: :class:`measures.RewardWeights` as an array (:func:`_weights`);
+        ``weight_array``: :class:`measures.RewardWeights` as an array (:func:`reward_weights`);
         ``terminate_on_collision``: whether a
         collision ends the episode (the crash penalty).  Returns the observations ``(B, N,
         obs_size)`` float32 (clipped), the rewards and the arrays of ``measurements``
-        (``sim.MEASUREMENTS``)."""
+        (``backend.MEASUREMENTS``)."""
         B, N = state.shape[0], state.shape[1]
         memo = heading.reshape(3, B * N)
         (obs, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
-         formation_error, intrusion, task_led, path_complete) = _evaluation_outputs(B, N,
+         formation_error, intrusion, task_led, path_complete) = evaluation_outputs(B, N,
                                                                                  obs_size)
         low = _negative(observation_high)
         assert formulas  # the formulas' digest: in the closure, so in numba's cache key
@@ -397,7 +398,7 @@ def _exchange_switch(b, zone, time, leader, slots, active_zone, offset_start, of
     """:meth:`Simulation._switch` of environment ``b`` into ``zone`` under the rules the fused
     step takes (``Simulation.fused``): the zone's specialist leads (``leader_rule =
     "specialist"``), old and new leader swap slots (``slot_assignment = "exchange"``,
-    ``zones.exchange_slots``) and the slots jump (``reform = "exchange"``: the offsets are the
+    ``leadership.exchange_slots``) and the slots jump (``reform = "exchange"``: the offsets are the
     target's, so a blend would start from the old target)."""
     N = slots.shape[1]
     old, new = leader[b], specialist[zone]
@@ -459,20 +460,20 @@ def _step_envs(first, stop, action, weight_array, advance_inputs, advance_consta
     terminated, truncated, info, max_cycles, terminate_on_collision = ends
     start, final, rng_states, next_double, drawn = restart
     N = state.shape[1]
-    weights = _weights(weight_array)
+    weights = reward_weights(weight_array)
     for b in range(first, stop):
         for i in range(N):
             for k in range(2):  # checks.clip_unit, then the torque [N m]
                 a = action[b, i, k] = ops.clip(action[b, i, k], -1.0, 1.0)
                 torque[b, i, k] = a * torque_limit
-    _advance_envs(first, stop, advance_inputs, advance_constants, advance_outputs)
+    advance_envs(first, stop, advance_inputs, advance_constants, advance_outputs)
     for b in range(first, stop):
         left_zone[b], old_leader[b] = active_zone[b], leader[b]
         if entered[b]:
             _exchange_switch(b, switch_zone[b], new_time, leader, slots, active_zone,
                              offset_start, offset_target, switch_time, prior_leader,
                              prior_slots, specialist, shape_offsets)
-    _evaluate_envs(first, stop, evaluate_inputs, evaluate_constants, weights, evaluate_outputs)
+    evaluate_envs(first, stop, evaluate_inputs, evaluate_constants, weights, evaluate_outputs)
     for b in range(first, stop):
         end, cut = measures.episode_end(path_complete[b], collision[b], terminate_on_collision,
                                         steps[b], max_cycles)
@@ -516,7 +517,7 @@ def _make_step(parallel, formulas):
         the ended environments ``(E,)`` in order, the observations (restarted), rewards,
         ``terminated``, ``truncated``, the ended environments' last observations ``(E, N,
         obs_size)`` in that order, and the measurements the infos carry
-        (``sim.STEP_MEASUREMENTS``; returning an array costs Python a box per step).  The
+        (``backend.STEP_MEASUREMENTS``; returning an array costs Python a box per step).  The
         ended environments' next episode's uniforms (``drawn.shape[1]`` each) from the
         generators whose state is at ``rng_states[b]`` (0: none; ``next_double`` as in
         :func:`uniforms`) go to their rows of ``drawn`` (the others' rows are left).  What
@@ -533,7 +534,7 @@ def _make_step(parallel, formulas):
         entered = np.empty(B, np.bool_)  # (every env's written; np.zeros: a parallel region)
         final = np.empty((B, N, obs_size), np.float32)
         (obs, rewards, separations, min_separation, gaps, collision, robot_collision, tracking,
-         formation_error, intrusion, task_led, path_complete) = _evaluation_outputs(B, N,
+         formation_error, intrusion, task_led, path_complete) = evaluation_outputs(B, N,
                                                                                  obs_size)
         terminated, truncated = np.empty(B, np.bool_), np.empty(B, np.bool_)
         info = np.empty((4, B), np.int64)
@@ -632,6 +633,30 @@ def threads() -> int:
     return numba.get_num_threads()
 
 
+def workers(wanted: int) -> int:
+    """How many Python threads share ``wanted`` independent rows of a loop that releases the
+    GIL (the planner's, the leader env's segments): :func:`threads`, at most ``wanted``, 1 in
+    a forked process (see :func:`_chunks`)."""
+    return 1 if _forked else max(1, min(threads(), wanted))
+
+
+_pool = None  # (pid, ThreadPoolExecutor): the one pool of run_shares
+
+
+def run_shares(fn, shares, *args):
+    """``fn(share, *args)`` for every share, on the one pool of threads (each row computed by
+    one thread: the same bits for any count); in this thread for a single share."""
+    global _pool
+    if len(shares) <= 1:
+        for share in shares:
+            fn(share, *args)
+        return
+    if _pool is None or _pool[0] != os.getpid() or _pool[1]._max_workers < len(shares):
+        _pool = os.getpid(), ThreadPoolExecutor(len(shares), thread_name_prefix="formation")
+    for done in [_pool[1].submit(fn, share, *args) for share in shares]:
+        done.result()
+
+
 def _chunks(state):
     """How many chunks of environments to run in parallel: 1 (serial) for a small batch, else
     one per thread (:func:`threads`): each chunk costs its own set-up (its tuples of arrays,
@@ -726,7 +751,7 @@ def uniforms(next_double, states, count):
     """``(E, count)``: ``count`` doubles from each of ``E`` bit generators, exactly what
     ``numpy.random.Generator.random(count)`` of each would draw (and advancing each the same):
     ``next_double`` is the address of their ``bit_generator.ctypes.next_double`` (one type of
-    bit generator for all, :func:`next_double_address`), ``states`` their
+    bit generator for all, :func:`formation_env.core.rng.next_double_address`), ``states`` their
     ``bit_generator.ctypes.state_address``."""
     out = np.empty((states.shape[0], count))
     for e in range(states.shape[0]):
@@ -734,7 +759,3 @@ def uniforms(next_double, states, count):
             out[e, k] = _next_double(next_double, states[e])
     return out
 
-
-def next_double_address(bit_generator) -> int:
-    """The address of ``bit_generator.ctypes.next_double``, as :func:`uniforms` takes it."""
-    return ctypes.cast(bit_generator.ctypes.next_double, ctypes.c_void_p).value
