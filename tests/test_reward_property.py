@@ -7,6 +7,10 @@ with a body overlap that ends the episode pays ``-w_collision * (max_steps + 1)`
 agent.  An episode crashing at step ``k <= max_steps`` therefore returns at most
 ``(k - 1) - (max_steps + 1) < 0``, while a completed collision-free episode returns > 0.
 The tests check both halves on real episodes of every built-in scenario and of random ones.
+
+Env v2 (issue 25) keeps the collision terms and pays ``[0, 1]`` per step (0 outside the settled
+window), so the same bound holds with ``>= 0`` for a completed episode: every test runs on both
+reward versions.
 """
 
 import numpy as np
@@ -16,6 +20,7 @@ from hypothesis import strategies as st
 
 import formation_env
 from formation_env import load_scenario
+from formation_env.core import measures
 
 
 def reference_returns(scenario):
@@ -64,19 +69,24 @@ def check(scenario):
     ref_total, ref_steps, ref_collided = reference_returns(sc)
     if ref_collided:  # the reference itself crashed: nothing to compare against
         return
-    # bounds of every step without a collision
-    assert np.all(ref_steps > 0.0) and np.all(ref_steps <= 1.0)
+    # bounds of every step without a collision (v2: 0 outside the settled window)
+    v2 = sc.reward.version == 2
+    assert np.all(ref_steps >= 0.0 if v2 else ref_steps > 0.0) and np.all(ref_steps <= 1.0)
     crash_total, k, collided = crash(sc)
     assert collided and k > 1  # a real crash, after some steps of driving
     assert np.all(crash_total < ref_total) and crash_total.mean() < ref_total.mean()
     # the worst case: a crash on the last possible step after max_steps - 1 perfect steps
     worst = (sc.max_steps - 1) * 1.0 - sc.reward.collision * (sc.max_steps + 1)
-    assert worst < 0.0 < ref_total.min()
+    assert worst < 0.0 <= ref_total.min() and (v2 or ref_total.min() > 0.0)
 
 
+VERSIONS = {1: {}, 2: measures.REWARD_V2}
+
+
+@pytest.mark.parametrize("version", [1, 2])
 @pytest.mark.parametrize("name", formation_env.builtin_scenarios())
-def test_crashing_never_pays_on_builtin_scenarios(name):
-    check(name)
+def test_crashing_never_pays_on_builtin_scenarios(name, version):
+    check(load_scenario(name, reward=VERSIONS[version]))
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -85,7 +95,8 @@ def test_crashing_never_pays_on_builtin_scenarios(name):
        weights=st.fixed_dictionaries(dict(
            tracking=st.floats(0.0, 50.0), formation=st.floats(0.0, 50.0),
            separation=st.floats(0.0, 50.0), effort=st.floats(0.0, 5.0),
-           task=st.floats(0.0, 1.0), collision=st.floats(1.0, 10.0))),
+           task=st.floats(0.0, 1.0), collision=st.floats(1.0, 10.0),
+           version=st.sampled_from([1, 2]), steady_after=st.floats(0.0, 20.0))),
        payload=st.floats(0.0, 0.5))
 def test_crashing_never_pays_on_random_scenarios(base, speed, dt, weights, payload):
     sc = load_scenario(base, dt=dt, substeps=2 if dt > 0.05 else 1, path={"speed": speed},
@@ -101,12 +112,13 @@ def test_reward_weights_that_would_break_the_guarantee_are_refused():
         load_scenario("paper", reward={"task": 1.5})
 
 
-def test_crash_rewards_are_the_same_on_both_backends():
+@pytest.mark.parametrize("version", [1, 2])
+def test_crash_rewards_are_the_same_on_both_backends(version):
     pytest.importorskip("numba")
-    a = crash("paper_disturbed", backend="numpy")
-    b = crash("paper_disturbed", backend="numba")
+    sc = load_scenario("paper_disturbed", reward=VERSIONS[version])
+    a = crash(sc, backend="numpy")
+    b = crash(sc, backend="numba")
     assert a[1:] == b[1:] and np.array_equal(a[0], b[0])
-    sc = load_scenario("paper_disturbed")
     # the crash step pays -(max_steps + 1) to all three robots, the earlier steps (0, 1] each
     assert np.all(a[0] <= (a[1] - 1) - (sc.max_steps + 1))
     assert np.all(a[0] > -(sc.max_steps + 1))
