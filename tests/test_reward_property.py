@@ -121,7 +121,8 @@ def test_crash_rewards_are_the_same_on_both_backends(version):
     assert a[1:] == b[1:] and np.array_equal(a[0], b[0])
     # the crash step pays -(max_steps + 1) to all three robots, the earlier steps (0, 1] each
     assert np.all(a[0] <= (a[1] - 1) - (sc.max_steps + 1))
-    assert np.all(a[0] > -(sc.max_steps + 1))
+    # (v2: the steps before the settled window pay 0)
+    assert np.all(a[0] >= -(sc.max_steps + 1) if version == 2 else a[0] > -(sc.max_steps + 1))
 
 
 def test_overlap_without_termination_costs_one_per_step():

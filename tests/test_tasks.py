@@ -47,7 +47,7 @@ def test_rejection_score_on_a_hand_made_trajectory():
     f = tasks.rejection_figures(time, alive, zone, fe, te, act, collided=[False, False],
                                 steady_after=1.0)
     # episode 0: window = samples 1-3 (since 1.0-2.0 s) and 6-7 (since 1.0, 1.5 s): 5 samples
-    assert f["settled_steps"].tolist() == [5.0, 4.0]  # episode 1: samples 1-4 (t 1.0-2.5 s)
+    assert f["settled_steps"].tolist() == [5.0, 5.0]  # episode 1: samples 1-5 (t 1.0-3.0 s)
     # every window sample: c_i = 0.003^2 + 0.004^2 + 1e-6 * (0.25 + 0.25) = 2.55e-5 m^2
     expected = math.sqrt(0.003**2 + 0.004**2 + 1e-6 * 0.5)
     np.testing.assert_allclose(f["rejection_score"], [expected, expected], rtol=1e-12)
