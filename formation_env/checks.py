@@ -240,3 +240,25 @@ def robot_order(value, num_robots: int, num_envs: int | None = None,
         raise ValueError(f"{name}: expected a permutation of the robot indices "
                          f"0..{num_robots - 1}{rows}, got {short(value)}")
     return arr.astype(np.int64)
+
+
+def vec_options(options, num_slots: int, supported: tuple[str, ...]) -> list[dict]:
+    """SB3 ``VecEnv.set_options`` input: None, one dict for every slot, or a list / tuple of
+    ``num_slots`` dicts (or None) -> ``num_slots`` dicts with the supported keys checked
+    (:func:`reset_options`); anything else a ValueError, before anything is set."""
+    if options is None or isinstance(options, Mapping):
+        one = reset_options(options, supported, stacklevel=4)
+        return [dict(one) for _ in range(num_slots)]
+    if not isinstance(options, (list, tuple)):
+        raise ValueError(f"options: expected None, a dict for every slot or a list of "
+                         f"{num_slots} dicts, got {type(options).__name__} ({short(options)})")
+    if len(options) != num_slots:
+        raise ValueError(f"options: expected {num_slots} dicts (one per slot), got "
+                         f"{len(options)}")
+    out = []
+    for k, o in enumerate(options):
+        if o is not None and not isinstance(o, Mapping):
+            raise ValueError(f"options[{k}]: expected a dict or None, got "
+                             f"{type(o).__name__} ({short(o)})")
+        out.append(dict(reset_options(o, supported, stacklevel=4)))
+    return out

@@ -101,9 +101,9 @@ def test_sb3_vec_env_uses_every_environments_options():
 
 def test_sb3_vec_env_refuses_different_options_for_robots_of_one_environment():
     venv = formation_env.make_sb3_vec_env(SCENARIO, num_envs=2, seed=0)
-    venv.set_options([{}, {"poses": np.zeros((3, 3))}] + [{}] * 4)
     with pytest.raises(ValueError, match=r"slots 0 and 1 are robots of environment 0"):
-        venv.reset()
+        venv.set_options([{}, {"poses": np.zeros((3, 3))}] + [{}] * 4)  # refused when given
+    venv.reset()
 
 
 def test_sb3_vec_env_num_envs_is_not_ambiguous():

@@ -261,13 +261,22 @@ def _vec_env_class():
         def seed(self, seed=None):
             """The next ``reset()`` seeds environment ``b`` with ``seed + b`` (all of its slots);
             ``None`` draws a seed, as SB3's ``VecEnv.seed`` does.  Returns each slot's env seed."""
+            seed = checks.seed(seed)  # not 1.5, "7", nan or -1 (as the env's reset)
             if seed is None:
                 # the global generator, as SB3 does, so that set_random_seed() fixes it too
                 seed = int(np.random.randint(0, 2**31 - 1))  # noqa: NPY002
-            self._next_seed = int(seed)
+            self._next_seed = seed
             n = self.num_robots
             self._seeds = [self._next_seed + slot // n for slot in range(self.num_envs)]
             return list(self._seeds)
+
+        def set_options(self, options=None):
+            """The next ``reset()``'s options: one dict for every slot, or one per slot (the
+            ``N`` slots of an environment alike); checked here, so a refused call leaves the
+            options that were set."""
+            slots = checks.vec_options(options, self.num_envs, RESET_OPTIONS)
+            self.batched._poses(self._env_options(slots))  # the values, as reset would check
+            self._options = slots
 
         def reset(self):
             obs, _ = self.batched.reset(seed=self._next_seed, options=self._env_options())
@@ -326,16 +335,17 @@ def _vec_env_class():
 
         # --- helpers ---------------------------------------------------------------------------
 
-        def _env_options(self):
+        def _env_options(self, slots=None):
             """The slots' reset options (``set_options``) as the batched env's: the ``N`` slots
             of an environment are one episode, so they must carry the same options; the
             environments may differ in their ``poses`` only (stacked to ``(B, N, 3)``)."""
+            slots = self._options if slots is None else slots
             n, B = self.num_robots, self.batched.num_envs
             per_env = []
             for b in range(B):
-                first = self._options[b * n] or {}
+                first = slots[b * n] or {}
                 for slot in range(b * n + 1, (b + 1) * n):
-                    if not _same_options(self._options[slot] or {}, first):
+                    if not _same_options(slots[slot] or {}, first):
                         raise ValueError(f"options: slots {b * n} and {slot} are robots of "
                                          f"environment {b}, one episode, and must have the same "
                                          f"reset options")

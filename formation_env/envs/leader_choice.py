@@ -441,7 +441,8 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         ``B`` (e.g. the same seed for every env: the same start, for paired comparisons; a
         family's mission then follows ``seed[0]``).  No options are taken."""
         if options:
-            raise ValueError(f"options: LeaderSelectVecEnv.reset takes none, got {options!r}")
+            raise ValueError(f"options: LeaderSelectVecEnv.reset takes none, got "
+                             f"{checks.short(options)}")
         if isinstance(seed, (list, tuple, np.ndarray)):
             if len(seed) != self.num_envs:
                 raise ValueError(f"seed: expected one seed per env ({self.num_envs}), got "
@@ -523,15 +524,20 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         return obs, reward, terminated, truncated, infos
 
     def _check_actions(self, actions):
-        a = np.asarray(actions)
+        """``(B,)`` robot indices: integers, or floats with integral values; not bools,
+        complex numbers, strings or another shape."""
         try:
-            index = a.astype(np.int64)
-            integral = a.shape == (self.num_envs,) and bool(np.all(index == a))
+            a = np.asarray(actions)
+            integral = a.dtype.kind in "iuf" and a.shape == (self.num_envs,) and bool(
+                np.isfinite(a).all())
+            index = a.astype(np.int64) if integral else None
+            integral = integral and bool(np.all(index == a))
         except (TypeError, ValueError, OverflowError):
             integral = False
         if not integral or not np.all((index >= 0) & (index < self.num_robots)):
             raise ValueError(f"actions: expected {self.num_envs} robot indices 0.."
-                             f"{self.num_robots - 1}, got {actions!r}")
+                             f"{self.num_robots - 1} (shape ({self.num_envs},)), got "
+                             f"{checks.short(actions)}")
         return index
 
     def close(self, **kwargs):
@@ -564,15 +570,23 @@ def _sb3_class():
             self._actions = None
 
         def seed(self, seed=None):
+            seed = checks.seed(seed)  # not -1, 1.5, "0" or nan: refused before it is kept
             self.venv._seed, self.venv._started = seed, False
             return [None if seed is None else seed + b for b in range(self.num_envs)]
+
+        def set_options(self, options=None):
+            """No reset options are taken: None, ``{}`` or a list of empty ones only."""
+            slots = [options] if options is None or isinstance(options, dict) else options
+            if not isinstance(slots, (list, tuple)) or any(o for o in slots):
+                raise ValueError(f"options: LeaderSelectVecEnv takes no reset options, got "
+                                 f"{checks.short(options)}")
 
         def reset(self):
             obs, _ = self.venv.reset()
             return obs
 
         def step_async(self, actions):
-            self._actions = np.asarray(actions).reshape(self.num_envs)
+            self._actions = self.venv._check_actions(actions)  # (B,) indices, checked now
 
         def step_wait(self):
             obs, reward, term, trunc, infos = self.venv.step(self._actions)
@@ -671,9 +685,11 @@ class LeaderSelectWrapper(gym.Env):
         return info
 
     def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
+        seed = checks.seed(seed)  # refused before anything changes (not gymnasium's Error)
         if options:
-            raise ValueError(f"options: LeaderSelectWrapper.reset takes none, got {options!r}")
+            raise ValueError(f"options: LeaderSelectWrapper.reset takes none, got "
+                             f"{checks.short(options)}")
+        super().reset(seed=seed)
         if seed is None and self.venv._rngs[0] is None:  # first reset: a seed from gymnasium's
             seed = int(self.np_random.integers(2**31))
         obs, infos = self.venv.reset(seed=seed)

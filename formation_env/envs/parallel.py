@@ -328,12 +328,9 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
 
     def reset(self, seed=None, options=None):
         seed = checks.seed(seed)
-        poses, scenario = self._parse_options(options)
+        poses, scenario, order = self._parse_options(options)  # all checked: nothing changed
         if scenario is not self.scenario:
             self._build(scenario)
-        order = options.get("robot_order") if isinstance(options, Mapping) else None
-        if order is not None:
-            order = checks.robot_order(order, self.sim.num_robots)
         self.sim.reset(seeds=[seed], poses=poses, robot_order=order)
         self.agents = self.possible_agents[:]
         self._started, self._ended = True, False
@@ -349,7 +346,8 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         return obs, infos
 
     def _parse_options(self, options):
-        """Validate ``reset`` options; returns ``(poses or None, scenario for this episode)``."""
+        """Validate every ``reset`` option before any is used; returns ``(poses or None,
+        scenario for this episode, robot order or None)``."""
         options = checks.reset_options(options, RESET_OPTIONS, stacklevel=4)
         scenario = self._base_scenario
         if options.get("scenario") is not None:
@@ -357,7 +355,10 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         poses = options.get("poses")
         if poses is not None:
             poses = checks.poses(poses, scenario.num_robots)
-        return poses, scenario
+        order = options.get("robot_order")
+        if order is not None:
+            order = checks.robot_order(order, scenario.num_robots)
+        return poses, scenario, order
 
     def _override_scenario(self, overrides):
         if not isinstance(overrides, Mapping):
@@ -533,6 +534,14 @@ class FormationOrderEnforcingWrapper(OrderEnforcingWrapper):
         if not self._has_reset:
             raise ValueError("step: call reset() before the first step()")
         super().step(action)
+
+    def reset(self, seed=None, options=None):
+        flags = self._has_reset, self._has_updated
+        try:
+            super().reset(seed=seed, options=options)
+        except BaseException:  # a refused reset: not reset, as before
+            self._has_reset, self._has_updated = flags
+            raise
 
 
 def env(scenario="paper", render_mode=None, max_cycles=None, backend=None, info_mode="full",

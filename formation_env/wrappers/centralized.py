@@ -96,8 +96,9 @@ class CentralizedWrapper(gym.Env):
         return info
 
     def reset(self, seed=None, options=None):
+        seed = checks.seed(seed)  # refused before anything changes (not gymnasium's Error)
+        obs, infos = self.env.reset(seed=seed, options=options)  # validates all, then resets
         super().reset(seed=seed)
-        obs, infos = self.env.reset(seed=seed, options=options)
         return self._obs(obs), self._info(infos)
 
     def step(self, action):
