@@ -37,12 +37,15 @@ import copy
 import dataclasses
 import functools
 import math
+import os
+import stat
 from collections import ChainMap
 from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from formation_env.checks import short
 from formation_env.core import formation, zones
 from formation_env.core.control import Gains
 from formation_env.core.robot import COULOMB_SMOOTHING, make_plant
@@ -89,7 +92,9 @@ class Check:
 
 
 def _is_number(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
+    """A bool is not a number here, nor an integer too large for a float's arithmetic."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and (
+        isinstance(x, float) or abs(x) < MAX_INT)
 
 
 def _bound(low, strict):
@@ -109,20 +114,20 @@ class Number(Check):
 
     def __call__(self, value, at):
         if not _is_number(value):
-            at.fail(f"expected a number, got {value!r}")
+            at.fail(f"expected a number, got {short(value)}")
         if not math.isfinite(value):
-            at.fail(f"must be finite, got {value!r}")
+            at.fail(f"must be finite, got {short(value)}")
         if self.integer and value != int(value):
-            at.fail(f"expected an integer, got {value!r}")
+            at.fail(f"expected an integer, got {short(value)}")
         low = self.low
         if low is not None and (value <= low if self.strict else value < low):
-            at.fail(f"must be {_bound(low, self.strict)}, got {value!r}")
+            at.fail(f"must be {_bound(low, self.strict)}, got {short(value)}")
         if self.high is not None and value > self.high:
-            at.fail(f"must be <= {self.high}, got {value!r}")
+            at.fail(f"must be <= {self.high}, got {short(value)}")
         if self.nonzero and value == 0:
             at.fail("must be non-zero")
         if self.choices is not None and value not in self.choices:
-            at.fail(f"expected one of {list(self.choices)}, got {value!r}")
+            at.fail(f"expected one of {list(self.choices)}, got {short(value)}")
         return int(value) if self.integer else float(value)
 
 
@@ -134,13 +139,13 @@ class Vector(Check):
 
     def __call__(self, value, at):
         if not isinstance(value, (list, tuple)) or len(value) != self.length:
-            at.fail(f"expected a list of {self.length} numbers, got {value!r}")
+            at.fail(f"expected a list of {self.length} numbers, got {short(value)}")
         out = []
         for i, x in enumerate(value):
             if not _is_number(x) or not math.isfinite(x):
-                at.item(i).fail(f"expected a finite number, got {x!r}")
+                at.item(i).fail(f"expected a finite number, got {short(x)}")
             if self.low is not None and (x <= self.low if self.strict else x < self.low):
-                at.item(i).fail(f"must be {_bound(self.low, self.strict)}, got {x!r}")
+                at.item(i).fail(f"must be {_bound(self.low, self.strict)}, got {short(x)}")
             out.append(float(x))
         return tuple(out)
 
@@ -167,9 +172,9 @@ class Text(Check):
 
     def __call__(self, value, at):
         if not isinstance(value, str) or not (value or self.empty):
-            at.fail(f"expected a {'' if self.empty else 'non-empty '}string, got {value!r}")
+            at.fail(f"expected a {'' if self.empty else 'non-empty '}string, got {short(value)}")
         if self.choices is not None and value not in self.choices:
-            at.fail(f"expected one of {list(self.choices)}, got {value!r}")
+            at.fail(f"expected one of {list(self.choices)}, got {short(value)}")
         return value
 
 
@@ -178,7 +183,7 @@ class Flag(Check):
 
     def __call__(self, value, at):
         if not isinstance(value, bool):
-            at.fail(f"expected true or false, got {value!r}")
+            at.fail(f"expected true or false, got {short(value)}")
         return value
 
 
@@ -187,7 +192,7 @@ class Names(Check):
 
     def __call__(self, value, at):
         if not isinstance(value, list) or not all(isinstance(s, str) and s for s in value):
-            at.fail(f"expected a list of non-empty strings, got {value!r}")
+            at.fail(f"expected a list of non-empty strings, got {short(value)}")
         return tuple(value)
 
 
@@ -203,7 +208,7 @@ class RobotRef(Check):
             return names.index(value)
         if isinstance(value, int) and not isinstance(value, bool) and 0 <= value < n:
             return value
-        at.fail(f"unknown robot {value!r}; robots are {names} (or indices 0..{n - 1})")
+        at.fail(f"unknown robot {short(value)}; robots are {names} (or indices 0..{n - 1})")
 
 
 class Offsets(Check):
@@ -214,12 +219,13 @@ class Offsets(Check):
     def __call__(self, value, at):
         n = len(at.scope["robots"])
         if not isinstance(value, list) or len(value) != n:
-            at.fail(f"expected {n} pairs [x, y] (one per robot, leader's first), got {value!r}")
+            at.fail(f"expected {n} pairs [x, y] (one per robot, leader's first), got "
+                    f"{short(value)}")
         out = []
         for i, pair in enumerate(value):
             if (not isinstance(pair, list) or len(pair) != 2
                     or not all(_is_number(v) and math.isfinite(v) for v in pair)):
-                at.item(i).fail(f"expected [x, y] finite numbers, got {pair!r}")
+                at.item(i).fail(f"expected [x, y] finite numbers, got {short(pair)}")
             out.append((float(pair[0]), float(pair[1])))
         if out[0] != (0.0, 0.0):
             at.item(0).fail(f"the leader's slot must be [0, 0], got {list(out[0])}")
@@ -233,7 +239,7 @@ class Points(Check):
         if (not isinstance(value, list) or len(value) < 2
                 or not all(isinstance(q, list) and len(q) == 2 and all(map(_is_number, q))
                            for q in value)):
-            at.fail(f"expected at least two [x, y] points, got {value!r}")
+            at.fail(f"expected at least two [x, y] points, got {short(value)}")
         arr = np.asarray(value, dtype=float)
         if not np.isfinite(arr).all():
             at.fail("must be finite")
@@ -265,7 +271,7 @@ class TableList(Check):
 
     def __call__(self, value, at):
         if not isinstance(value, list) or not value:
-            at.fail(f"expected a non-empty list of tables, got {value!r}")
+            at.fail(f"expected a non-empty list of tables, got {short(value)}")
         items = tuple(read_table(self.cls, v, dataclasses.replace(
             at.item(i), scope=at.scope.new_child({"_index": i}))) for i, v in enumerate(value))
         finish = getattr(self.cls, "_finish_list", None)
@@ -826,17 +832,114 @@ def to_raw(s: Scenario) -> dict:
     return raw(s, None)
 
 
+# Limits of a scenario file: a file that passes them parses in bounded time and memory.
+MAX_FILE_BYTES = 1 << 20  # 1 MiB (the built-in ones are ~2 KB)
+MAX_PATH_CHARS, MAX_NAME_CHARS = 4096, 255
+MAX_NESTING = 32  # tables and lists inside each other
+MAX_VALUES = 200_000  # numbers, strings, tables and lists in one file
+MAX_INT = 2 ** 63  # larger integers are refused (a float's range ends near 1.8e308)
+
+
+def _regular_file(name_or_path, path: Path) -> Path | None:
+    """``path`` if it names a regular file, None if nothing is there; a ValueError for an
+    over-long name, a directory, a FIFO, a device (``/dev/zero``) or an unreadable path."""
+    text = str(path)
+    if len(text) > MAX_PATH_CHARS or any(len(part) > MAX_NAME_CHARS for part in path.parts):
+        raise ValueError(f"scenario: {short(str(name_or_path))}: path too long (at most "
+                         f"{MAX_PATH_CHARS} characters, {MAX_NAME_CHARS} per name)")
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise ValueError(f"scenario: {short(text)}: cannot be read: {exc.strerror}") from exc
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise ValueError(f"{text}: {kind}; expected a .toml, .yaml or .yml scenario file")
+    return path
+
+
+def _read_text(path: Path) -> str:
+    """The file's UTF-8 text, at most :data:`MAX_FILE_BYTES`; opened without blocking and
+    checked again once open (the path may have been swapped for a FIFO meanwhile)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read: {exc.strerror}") from exc
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            raise ValueError(f"{path}: not a regular file")
+        data = f.read(MAX_FILE_BYTES + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise ValueError(f"{path}: larger than {MAX_FILE_BYTES} bytes; not a scenario file")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+
+
+def _safe_yaml(text: str, path: Path):
+    """``yaml.safe_load`` after refusing aliases (``*name``: a few hundred bytes of them
+    expand to billions of values, or to a table containing itself) and deep nesting."""
+    try:
+        import yaml
+    except ModuleNotFoundError as exc:
+        raise ValueError(f"{path}: YAML scenarios need PyYAML "
+                         "(pip install 'formation-env[yaml]')") from exc
+    depth = 0
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        where = f"line {event.start_mark.line + 1}" if event.start_mark else "?"
+        if isinstance(event, yaml.AliasEvent):
+            raise ValueError(f"{path}: {where}: YAML aliases (*{str(event.anchor)[:40]}) are "
+                             f"not allowed in a scenario file")
+        if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > MAX_NESTING:
+                raise ValueError(f"{path}: {where}: nested deeper than {MAX_NESTING} levels")
+        elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+    return yaml.safe_load(text)
+
+
+def _check_structure(data, path: Path) -> None:
+    """Depth, size, key types and integer range of parsed data, walked without recursion;
+    a ValueError naming the file and the key."""
+    todo, count = [(data, "", 0)], 0
+    while todo:
+        value, key_path, depth = todo.pop()
+        count += 1
+        if count > MAX_VALUES:
+            raise ValueError(f"{path}: more than {MAX_VALUES} values; not a scenario file")
+        if depth > MAX_NESTING:
+            raise ValueError(f"{path}: {key_path}: nested deeper than {MAX_NESTING} levels")
+        if isinstance(value, dict):
+            for k, v in value.items():
+                if not isinstance(k, str):
+                    raise ValueError(f"{path}: {key_path or 'top level'}: keys must be text, got "
+                                     f"{short(k)}")
+                todo.append((v, f"{key_path}.{k}" if key_path else k, depth + 1))
+        elif isinstance(value, list):
+            todo.extend((v, f"{key_path}[{i}]", depth + 1) for i, v in enumerate(value))
+        elif isinstance(value, int) and not isinstance(value, bool) and abs(value) >= MAX_INT:
+            raise ValueError(f"{path}: {key_path}: integer out of range (|x| < 2**63), got "
+                             f"{short(value)}")
+
+
 def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
     if not isinstance(name_or_path, (str, Path)):
         raise ValueError(f"scenario: expected a built-in name {builtin_scenarios()}, a path or a "
                          f"Scenario, got {type(name_or_path).__name__}")
     path = Path(name_or_path)
-    if path.suffix == "" and (SCENARIO_DIR / f"{name_or_path}.toml").exists():
-        path = SCENARIO_DIR / f"{name_or_path}.toml"
-    elif not path.exists():
-        raise ValueError(f"scenario: {str(name_or_path)!r} is neither a built-in scenario "
+    builtin = SCENARIO_DIR / f"{name_or_path}.toml"
+    if (path.suffix == "" and len(str(name_or_path)) <= MAX_NAME_CHARS
+            and "/" not in str(name_or_path) and builtin.is_file()):
+        path = builtin
+    elif _regular_file(name_or_path, path) is None:
+        raise ValueError(f"scenario: {short(str(name_or_path))} is neither a built-in scenario "
                          f"{builtin_scenarios()} nor an existing file")
-    text = path.read_text()
+    if path.suffix not in (".toml", ".yaml", ".yml"):  # before reading anything
+        raise ValueError(f"{path}: expected a .toml, .yaml or .yml file")
+    text = _read_text(path)
     try:
         if path.suffix == ".toml":
             try:
@@ -844,32 +947,35 @@ def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
             except ModuleNotFoundError:  # Python 3.10
                 import tomli as tomllib
             data = tomllib.loads(text)
-        elif path.suffix in (".yaml", ".yml"):
-            try:
-                import yaml
-            except ModuleNotFoundError as exc:
-                raise ValueError(f"{path}: YAML scenarios need PyYAML "
-                                 "(pip install 'formation-env[yaml]')") from exc
-            data = yaml.safe_load(text)
         else:
-            raise ValueError(f"{path}: expected a .toml, .yaml or .yml file")
+            data = _safe_yaml(text, path)
     except ValueError as exc:
         if str(path) in str(exc):
             raise
-        raise ValueError(f"{path}: cannot parse: {exc}") from exc
+        raise ValueError(f"{path}: cannot parse: {short(str(exc), 300)}") from exc
+    except RecursionError:
+        raise ValueError(f"{path}: nested deeper than {MAX_NESTING} levels") from None
     except Exception as exc:  # yaml.YAMLError and friends
-        raise ValueError(f"{path}: cannot parse: {exc}") from exc
+        raise ValueError(f"{path}: cannot parse: {short(str(exc), 300)}") from exc
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a table of keys at the top level")
+    _check_structure(data, path)
     if "extends" in data:
         # A file may build on another: its keys apply on top of the base's, as overrides do.
         base = data.pop("extends")
         if not isinstance(base, str) or _depth > 8:
-            raise ValueError(f"{path.name}: extends: expected the name or path of one scenario "
-                             f"(at most 8 levels), got {base!r}")
-        if not Path(base).is_absolute() and (path.parent / base).exists():
-            base = str(path.parent / base)
-        base_raw, _ = _read(base, _depth + 1)
+            raise ValueError(f"{path}: extends: expected the name or path of one scenario "
+                             f"(at most 8 levels), got {short(base)}")
+        if not Path(base).is_absolute() and len(base) <= MAX_PATH_CHARS:
+            try:
+                if (path.parent / base).exists():
+                    base = str(path.parent / base)
+            except OSError:  # an over-long name: _read says so
+                pass
+        try:
+            base_raw, _ = _read(base, _depth + 1)
+        except ValueError as exc:
+            raise ValueError(f"{path}: extends: {exc}") from exc
         data = merge_overrides(base_raw, data)
     return data, path.name
 
