@@ -1,8 +1,8 @@
 """How the leader task's formation error decays after a switch: the binned error, the steady
 error by path type, and the share of switches a settle threshold counts as settled.
 
-    python benchmarks/leader_settling.py                          # six_robots + 100 missions
-    python benchmarks/leader_settling.py --missions 200 --rule min_travel
+    python benchmarks/leader_settling.py --episodes 10 --missions 100   # the tables of the docs
+    python benchmarks/leader_settling.py --missions 100 --family generated_spaced --scenarios
 
 Every decision takes ``--rule``; the formation error (``measurements``' ``formation_error``, the
 RMS follower shape error) is recorded at every step after each switch until the next zone
@@ -11,8 +11,9 @@ in 2 s bins of the time since the switch; the *steady* error, the median over sw
 segment's minimum over its last ``--tail`` seconds (the switches whose segment lasts longer than
 ``--tail`` plus 12 s), by path type (``line``, ``waypoints``, ``circle``); and the share of
 switches that settle (below the threshold until the segment's end) for each threshold of
-``--thresholds``.  Six_robots runs ``--episodes`` seeds; missions are generated family missions
-``--first-seed`` onwards (the held-out range of ``training/evaluate_leader.py``).
+``--thresholds``.  Each of ``--scenarios`` (default: six_robots) runs
+``--episodes`` seeds; then ``--missions`` missions of ``--family``, seeds ``--first-seed``
+onwards (the held-out range of ``training/evaluate_leader.py``).
 """
 
 from __future__ import annotations
@@ -105,13 +106,17 @@ def main(argv=None):
     p.add_argument("--thresholds", type=float, nargs="+", default=[0.05, 0.1, 0.2])
     p.add_argument("--bins", type=float, default=24.0, help="seconds the bins cover")
     p.add_argument("--family", default="generated")
+    p.add_argument("--scenarios", nargs="*", default=["six_robots"])
     args = p.parse_args(argv)
     from formation_env.scenario import generate, load_scenario
 
-    six = load_scenario("six_robots")
-    traces = [tr for s in range(args.episodes) for tr in switch_traces(six, s, args.rule)]
-    summarise("six_robots", traces, ["circle"] * len(traces), args.tail, args.thresholds,
-              args.bins)
+    for name in args.scenarios:
+        sc = load_scenario(name)
+        traces = [tr for s in range(args.episodes) for tr in switch_traces(sc, s, args.rule)]
+        summarise(f"{name}, {args.episodes} episodes", traces, [sc.path["type"]] * len(traces),
+                  args.tail, args.thresholds, args.bins)
+    if not args.missions:
+        return
     fam = generate.family(args.family)
     traces, kinds = [], []
     for k in range(args.missions):

@@ -197,3 +197,34 @@ def test_the_settle_criterion_numbers():
     circle = steady_errors("generated_spaced", 1_000_002)  # a ring: the circle's curvature
     assert generate.family("generated_spaced").draw(1_000_002).path["type"] == "circle"
     assert max(circle) < 1e-3
+
+
+def test_teacher_cloning_and_the_evaluation_tables(tmp_path):
+    import json
+
+    from training import train_leader
+
+    out, cache = tmp_path / "leader", tmp_path / "teacher.npz"
+    args = ["--scenario", "generated_spaced", "--lookahead", "2", "--reward", "reform_time",
+            "--total-timesteps", "0", "--teacher-missions", "2", "--teacher-epochs", "200",
+            "--teacher-cache", str(cache), "--num-envs", "2", "--out-dir", str(out),
+            "--no-progress"]
+    model = train_leader.main(args)
+    data = np.load(cache)
+    assert data["obs"].shape[1] == 80 and len(data["actions"]) >= 4
+    assert data["masks"][np.arange(len(data["actions"])), data["actions"]].all()  # capable
+    a, _ = model.predict(data["obs"], action_masks=data["masks"], deterministic=True)
+    assert np.array_equal(a, data["actions"])  # a handful of decisions, learnt by heart
+    summary, comparisons = evaluate_leader.main([str(out / "final"), "--missions", "2",
+                                                 "--family", "generated_spaced",
+                                                 "--out", str(tmp_path / "eval")])
+    assert set(summary) == {*evaluate_leader.RULES, "best_rule", "lookahead", "oracle", "final"}
+    assert summary["oracle"]["gap_closed"] == 1.0 or np.isnan(summary["oracle"]["gap_closed"])
+    best = min(summary[r]["reform_time"]["mean"] for r in evaluate_leader.RULES)
+    assert summary["oracle"]["reform_time"]["mean"] <= summary["best_rule"]["reform_time"][
+        "mean"] <= best
+    assert "final - oracle" in comparisons and "final - best_rule" in comparisons
+    table = (tmp_path / "eval" / "table.md").read_text()
+    assert "| gap_closed |" in table and "| oracle |" in table
+    rows = json.loads((tmp_path / "eval" / "results.json").read_text())["missions"]
+    assert rows[0]["best_rule"]["rule"] in evaluate_leader.RULES

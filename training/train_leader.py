@@ -13,7 +13,11 @@ environments share a mission until each has ended an episode in it, then all mov
 one.  Invalid choices (robots without the zone's skill) are masked out.  Every
 ``--checkpoint-every`` decisions the model is checkpointed to ``<out-dir>/checkpoints/``
 (:mod:`training.checkpoints`: temporary file + ``os.replace``, then ``latest.json``), and
-``--resume`` continues from the last complete checkpoint, as in ``train_residual.py``.  At the
+``--resume`` continues from the last complete checkpoint, as in ``train_residual.py``.
+``--teacher-missions N`` first clones a teacher, the lookahead oracle
+(:mod:`formation_env.policies.leader_oracle`, which simulates every candidate on a copy of the
+env) on the decisions of ``N`` missions, into the policy, which PPO then trains on; the student
+sees only the observation (``--lookahead``: the upcoming zones).  At the
 end the policy is saved (``<out-dir>/final``, and ``--save-to``); ``--eval-episodes`` gives a
 quick comparison with the fixed rules, the paired study on held-out missions is
 ``training/evaluate_leader.py``.
@@ -62,6 +66,12 @@ class Args:
     progress: bool = True
     lookahead: int = 0  # upcoming zones in the observation (LeaderSelectVecEnv(lookahead=...))
     reward: str = "shaped"  # or "reform_time": minus each decision's cost in the task's score
+    teacher_missions: int = 0  # > 0: first clone the lookahead oracle on this many missions
+    teacher_seed: int = 0  # the teacher's missions: the family's missions of this seed
+    teacher_explore: float = 0.5  # share of the teacher's walk taken by a random capable robot
+    teacher_epochs: int = 30  # behaviour-cloning passes over the teacher's decisions
+    teacher_cache: str = ""  # .npz of the teacher's decisions: read if it exists, else written;
+    # several, comma-separated (all must exist): their decisions together
 
 
 def parse_args(argv=None) -> Args:
@@ -84,6 +94,78 @@ def make_vec_env(scenario, num_envs, seed, max_cycles, **env_kwargs):
     venv = LeaderSelectVecEnv(scenario, num_envs, seed=seed, max_cycles=max_cycles or None,
                               **env_kwargs)
     return VecMonitor(venv.sb3())
+
+
+def teacher_decisions(args):
+    """The lookahead oracle's choices (:mod:`formation_env.policies.leader_oracle`, the whole
+    mission searched) at the decisions of ``args.teacher_missions`` missions of the training
+    family (mission seeds of ``args.teacher_seed``): ``(obs, masks, actions)`` arrays.  The walk
+    between decisions follows the oracle, or with probability ``args.teacher_explore`` a random
+    capable robot, so that the student also sees states the oracle would not reach."""
+    import numpy as np
+
+    from formation_env.policies import leader_oracle
+    from formation_env.scenario import generate
+    from formation_env.wrappers import LeaderSelectVecEnv
+
+    fam = generate.family(args.scenario)
+    rng = np.random.default_rng(args.teacher_seed)
+    obs_rows, masks, actions = [], [], []
+    for k in range(args.teacher_missions):
+        seed = generate.MissionFamily.mission_seed(args.teacher_seed, k)
+        sc = fam.draw(seed) if fam is not None else args.scenario
+        venv = LeaderSelectVecEnv(sc, 1, autoreset=False, lookahead=args.lookahead)
+        obs, infos = venv.reset(seed=[seed])
+        while infos["capable"][0].any():
+            best = leader_oracle.search(venv, infos)[2][0]["action"]
+            obs_rows.append(obs[0])
+            masks.append(venv.action_masks()[0])
+            actions.append(best)
+            capable = np.flatnonzero(infos["capable"][0])
+            a = rng.choice(capable) if rng.random() < args.teacher_explore else best
+            obs, _, term, trunc, infos = venv.step(np.array([a]))
+            if term[0] or trunc[0]:
+                break
+    return np.array(obs_rows), np.array(masks), np.array(actions)
+
+
+def clone_teacher(model, args):
+    """Behaviour cloning of :func:`teacher_decisions` into ``model``'s policy (the masked
+    log-likelihood of the teacher's choices, the policy's own optimizer): the student's start."""
+    import numpy as np
+    import torch
+
+    caches = [Path(c) for c in args.teacher_cache.split(",") if c]
+    cache = caches[0] if len(caches) == 1 else None
+    if len(caches) > 1 or (cache is not None and cache.exists()):
+        data = [np.load(c) for c in caches]  # a missing one fails here
+        obs, masks, actions = (np.concatenate([d[k] for d in data])
+                               for k in ("obs", "masks", "actions"))
+    else:
+        t0 = time.time()
+        obs, masks, actions = teacher_decisions(args)
+        print(f"teacher: {len(actions)} decisions of {args.teacher_missions} missions in "
+              f"{time.time() - t0:.0f} s")
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(cache, obs=obs, masks=masks, actions=actions)
+    policy = model.policy
+    gen = torch.Generator().manual_seed(args.seed)
+    o, m, a = (torch.as_tensor(x) for x in (obs, masks, actions))
+    for _ in range(args.teacher_epochs):
+        order = torch.randperm(len(a), generator=gen)
+        for start in range(0, len(a), args.batch_size):
+            idx = order[start:start + args.batch_size]
+            _, log_prob, _ = policy.evaluate_actions(o[idx], a[idx], action_masks=m[idx])
+            loss = -log_prob.mean()
+            policy.optimizer.zero_grad()
+            loss.backward()
+            policy.optimizer.step()
+    with torch.no_grad():
+        dist = policy.get_distribution(o, action_masks=m.numpy())
+        agree = float((dist.distribution.probs.argmax(-1) == a).float().mean())
+    print(f"teacher: cloned {len(a)} decisions, {agree:.1%} of them agree")
+    return agree
 
 
 def main(argv=None):
@@ -121,6 +203,8 @@ def main(argv=None):
                             ent_coef=args.ent_coef, seed=args.seed, device="cpu",
                             tensorboard_log=str(out / "tb"),
                             policy_kwargs=dict(net_arch=dict(pi=arch, vf=arch)), verbose=0)
+        if args.teacher_missions:
+            clone_teacher(model, args)
 
     def ckpt_extra():
         return dict(wall_time=prior_wall + time.time() - t0, args=dataclasses.asdict(args))
