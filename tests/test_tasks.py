@@ -135,7 +135,7 @@ def test_privileged_values_equal_the_simulations():
     from formation_env.core import robot
 
     v, w = sim.state[..., 3], sim.state[..., 4]
-    fv, fw = robot.friction(v, w, sim.plant)
+    fv, fw = robot.friction_force(v, w, sim.plant.viscous, sim.plant.coulomb, sim.plant.half_axle)
     r, R = float(nominal.wheel_radius), float(nominal.half_axle)
     total = p["friction_torque"].sum(-1) / r
     np.testing.assert_allclose(total, fv, rtol=1e-12, atol=1e-12)

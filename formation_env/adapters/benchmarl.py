@@ -141,7 +141,10 @@ class FormationTask(TaskClass):
         return False
 
     def max_steps(self, env: EnvBase) -> int:
-        return int(env._env.unwrapped.max_cycles)
+        cfg = {**DEFAULTS, **self.config}  # as make_parallel_env builds it
+        if cfg["max_cycles"] is not None:
+            return int(cfg["max_cycles"])
+        return formation_env.load_scenario(cfg["scenario"], **dict(cfg["overrides"])).max_steps
 
     def group_map(self, env: EnvBase) -> dict[str, list[str]]:
         return env.group_map

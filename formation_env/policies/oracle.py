@@ -29,6 +29,7 @@ import numpy as np
 from formation_env.core import spec
 from formation_env.core.robot import Plant
 from formation_env.core.simulation import controller_from_observation
+from formation_env.policies.reference import scenario_of, tuned_parameters
 from formation_env.scenario import load_scenario
 
 
@@ -41,8 +42,6 @@ class OraclePolicy:
     for the scenario's tuned reference gains."""
 
     def __init__(self, env, gains: Mapping | None = None):
-        from formation_env.policies.reference import scenario_of, tuned_parameters
-
         scenario = scenario_of(env)
         if gains is None:
             gains = tuned_parameters(scenario).get("reference", {})
