@@ -181,8 +181,11 @@ def main(argv=None):
 
         from formation_env.wrappers import LeaderSelectVecEnv
 
-        spaces = LeaderSelectVecEnv(fam.draw(args.first_seed), 1)
         for path in args.models:  # data only: nothing from the directory is unpickled or run
+            wrapper = checkpoints.read_json(Path(path) / "config.json").get("wrapper")
+            wrapper = wrapper if isinstance(wrapper, dict) else {}  # the leader env's options
+            spaces = LeaderSelectVecEnv(fam.draw(args.first_seed), 1,
+                                        lookahead=int(wrapper.get("lookahead", 0)))
             models[Path(path).name] = checkpoints.load_model_dir(
                 MaskablePPO, path, observation_space=spaces.single_observation_space,
                 action_space=spaces.single_action_space)
