@@ -60,7 +60,7 @@ class PointerTable:
         self._cached = {}
 
     def __getstate__(self):
-        return {}
+        return {"_cached": {}}  # (a true value: pickle then calls __setstate__)
 
     def __setstate__(self, state):
         self._cached = {}
