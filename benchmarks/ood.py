@@ -65,7 +65,7 @@ def run(conditions, names, episodes, seed, progress=True) -> dict:
             rows = evaluate.control_rows(sc, policy, range(seed, seed + episodes))
             out[label][Path(name).name if kind == "residual" else name] = rows
             if progress:
-                score = tasks.summary([r["rejection_score"] for r in rows])
+                score = tasks.summary([r["rejection_score"] for r in rows], interval=False)
                 print(f"{label} / {name}: score IQM {1e3 * score['iqm']:.3f} mm, max "
                       f"{1e3 * score['max']:.3f} mm ({time.perf_counter() - t0:.0f} s)",
                       flush=True)
@@ -81,7 +81,7 @@ def compact_table(results: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for label, by_policy in results.items():
         cells = [label]
-        score = {n: tasks.summary([r["rejection_score"] for r in rows])
+        score = {n: tasks.summary([r["rejection_score"] for r in rows], interval=False)
                  for n, rows in by_policy.items()}
         for n, rows in by_policy.items():
             c = sum(r["collided"] > 0 for r in rows)

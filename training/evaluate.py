@@ -415,7 +415,7 @@ def task_table(all_rows: dict, classical=CLASSICAL_BASELINES, oracle="oracle") -
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, rows in all_rows.items():
         s = score[name]
-        parts = [tasks.summary([r[k] for r in rows]) for k in
+        parts = [tasks.summary([r[k] for r in rows], interval=False) for k in
                  ("settled_formation_rms", "settled_tracking_rms", "settled_effort",
                   "reform_time")]
         fails = int(np.nansum([r["reform_failures"] for r in rows]))

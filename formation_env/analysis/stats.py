@@ -61,7 +61,10 @@ def bootstrap_ci(values, statistic=iqm, strata=None, resamples=2000, confidence=
     groups = [np.flatnonzero(labels == g) for g in np.unique(labels)]
     picks = np.concatenate([g[rng.integers(0, len(g), (resamples, len(g)))] for g in groups],
                            axis=1)
-    boots = np.array([statistic(x[row]) for row in picks])
+    if statistic is iqm and np.isfinite(x).all():  # one vectorised call (~100x faster)
+        boots = _stats.trim_mean(x[picks], 0.25, axis=1)
+    else:
+        boots = np.array([statistic(x[row]) for row in picks])
     tail = 100 * (1 - confidence) / 2
     low, high = np.nanpercentile(boots, [tail, 100 - tail])
     return float(statistic(x)), float(low), float(high)

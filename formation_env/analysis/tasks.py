@@ -178,18 +178,19 @@ def worst_mean(values, share: float = WORST_SHARE, higher_is_worse: bool = True)
     return float(x[-k:].mean() if higher_is_worse else x[:k].mean())
 
 
-def summary(values, higher_is_worse: bool = True) -> dict:
+def summary(values, higher_is_worse: bool = True, interval: bool = True) -> dict:
     """Per-episode values as the tables show them: ``iqm`` with its 95 % stratified-bootstrap
-    interval (``low``, ``high``; :func:`formation_env.analysis.stats.bootstrap_ci`), the mean
-    of the worst 5 % (``worst5``), the worst (``max``, or the minimum if lower is worse), the
-    ``mean``, ``n`` finite episodes and ``nan`` episodes without a value (counted, not
-    hidden)."""
+    interval (``low``, ``high``; :func:`formation_env.analysis.stats.bootstrap_ci`; NaN with
+    ``interval=False``, which saves the resampling), the mean of the worst 5 % (``worst5``),
+    the worst (``max``, or the minimum if lower is worse), the ``mean``, ``n`` finite episodes
+    and ``nan`` episodes without a value (counted, not hidden)."""
     x = np.asarray(values, dtype=float).ravel()
     finite = x[np.isfinite(x)]
     out = dict(n=int(finite.size), nan=int(x.size - finite.size))
     if not finite.size:
         return {**out, **{k: math.nan for k in ("iqm", "low", "high", "worst5", "max", "mean")}}
-    point, low, high = stats.bootstrap_ci(finite)
+    point, low, high = (stats.bootstrap_ci(finite) if interval
+                        else (stats.iqm(finite), math.nan, math.nan))
     worst = float(finite.max() if higher_is_worse else finite.min())
     return {**out, "iqm": point, "low": low, "high": high, "mean": float(finite.mean()),
             "worst5": worst_mean(finite, higher_is_worse=higher_is_worse), "max": worst}
