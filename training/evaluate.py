@@ -410,7 +410,7 @@ def task_table(all_rows: dict, classical=CLASSICAL_BASELINES, oracle="oracle") -
     present = [n for n in all_rows if n in classical]
     strongest = min(present, key=lambda n: score[n]["iqm"]) if present else None
     head = ["policy", "score [mm] IQM [95% CI]", "worst 5% [mm]", "max [mm]",
-            "settled formation RMS [mm]", "settled tracking RMS [mm]", "effort |a|",
+            "settled formation RMS [mm]", "settled tracking RMS [mm]", "effort RMS a_i",
             "re-form time [s]", "unsettled switches", "collided", "NaN", "p", "gap closed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, rows in all_rows.items():
