@@ -45,6 +45,11 @@ Raw batched API: :class:`BatchedFormationEnv`
   ``collision``, ``formation_error``, ``task_led (B,)``, ``tracking_error (B, N)``,
   ``episode_step (B,)`` and ``switch_events``, a list of the step's leader switches (dicts with
   ``env``, ``time``, ``step``, ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader``).
+* ``privileged() -> dict``: the true plant, friction and wheel disturbance of every
+  environment's current episode, named arrays ``(B, N, ...)`` (keys and units:
+  :mod:`formation_env.core.privileged`), for the privileged oracle
+  (``formation_env.policies.make_policy("oracle", env)``), an asymmetric critic or a
+  teacher; no observation carries it.
 * ``action_fn(obs, actions) -> actions``: an optional hook applied to the actions before they
   are clipped and stepped, given the observations ``(B, N, obs_dim)`` the actions were chosen
   from, e.g. a residual on the paper's controller::
@@ -96,7 +101,7 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env import checks
-from formation_env.core import simulation, spec
+from formation_env.core import privileged, simulation, spec
 from formation_env.scenario import Scenario, load_scenario
 
 ActionFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -208,8 +213,6 @@ class BatchedFormationEnv:
         asymmetric critic or a teacher: the true plant, friction and disturbance of every robot,
         named arrays ``(B, N, ...)`` (keys, units: :mod:`formation_env.core.privileged`); after
         a same-step autoreset, those of the new episode (matching ``obs``)."""
-        from formation_env.core import privileged
-
         return privileged.privileged(self.sim)
 
     def close(self):

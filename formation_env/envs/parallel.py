@@ -238,7 +238,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from formation_env import checks
-from formation_env.core import measures, simulation, spec
+from formation_env.core import measures, privileged, simulation, spec
 from formation_env.core.zones import NO_ZONE
 from formation_env.scenario import Scenario, load_scenario
 
@@ -474,8 +474,6 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         """Privileged information of this episode, for an oracle, an asymmetric critic or a
         teacher: the true plant, friction and disturbance of every robot, named arrays ``(N,
         ...)`` (keys, units: :mod:`formation_env.core.privileged`).  No policy observes it."""
-        from formation_env.core import privileged
-
         return {k: v[0] for k, v in privileged.privileged(self.sim).items()}
 
     def state(self):
