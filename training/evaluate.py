@@ -14,8 +14,7 @@ Policies (``policy`` and ``--compare``):
   ``train_residual.py``): PPO residual on top of the reference controller;
 * ``specialist``, ``nearest_capable``, ``min_travel``: leader-choice rules on
   :class:`formation_env.wrappers.LeaderSelectWrapper` (the paper's rule is ``specialist``);
-* a leader model directory (``model.zip``, ``config.json`` from ``train_leader.py``).
-
+* a leader model directory (``model.zip``, ``config.json`` from ``train_leader.py``);
 * ``oracle``: the privileged oracle (:mod:`formation_env.policies.oracle`, not deployable), and
   ``floor``: the tuned reference on the scenario without disturbances (the oracle's floor);
   both are added to every controller table (``--no-headroom`` leaves them out).
@@ -33,9 +32,10 @@ of :data:`analysis.stats.SEEDS`, from 30000) and reports the mean and 95% interv
 t over episodes) of: the episode-mean formation error, the mean tracking error, the minimum
 separation between reference points, the collision steps, the return (sum over steps of the
 agents' mean reward).  Controllers run all their episodes at once on the batched env
-(:mod:`baselines.rollout`) and get, in a second table, the benchmark's figures
-(:data:`BENCH_METRICS`, :func:`formation_env.analysis.metrics.separated_metrics`: steady tracking,
-re-formation, safety, effort) as IQM with 95% stratified-bootstrap intervals and a two-sided
+(:mod:`baselines.rollout`) and get, in a third table, diagnostic figures
+(:data:`BENCH_METRICS`, :func:`formation_env.analysis.metrics.separated_metrics`: steady tracking
+10 s after every switch, re-formation, safety, effort; not ``reform_peak_error``, the
+reference's own jump, nor ``collided``, counted in the first table) as IQM with 95% stratified-bootstrap intervals and a two-sided
 Wilcoxon signed-rank p-value against the first policy on the same seeds
 (:mod:`formation_env.analysis.stats`).  For leader choice: ``settle_time``, the episode's mean
 re-formation time over the switches that settled (formation error below the threshold, 0.2 m,
