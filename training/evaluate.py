@@ -35,8 +35,9 @@ agents' mean reward).  Controllers run all their episodes at once on the batched
 (:mod:`baselines.rollout`) and get, in a third table, diagnostic figures
 (:data:`BENCH_METRICS`, :func:`formation_env.analysis.metrics.separated_metrics`: steady tracking
 10 s after every switch, re-formation, safety, effort; not ``reform_peak_error``, the
-reference's own jump, nor ``collided``, counted in the first table) as IQM with 95% stratified-bootstrap intervals and a two-sided
-Wilcoxon signed-rank p-value against the first policy on the same seeds
+reference's own jump, nor ``collided``, counted in the first table) as IQM with 95%
+stratified-bootstrap intervals and a two-sided Wilcoxon signed-rank p-value against the first
+policy on the same seeds
 (:mod:`formation_env.analysis.stats`).  For leader choice: ``settle_time``, the episode's mean
 re-formation time over the switches that settled (formation error below the threshold, 0.2 m,
 and staying below until the next zone); ``settled``, the fraction of switches that settled (a
