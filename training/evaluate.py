@@ -14,8 +14,7 @@ Policies (``policy`` and ``--compare``):
   ``train_residual.py``): PPO residual on top of the reference controller;
 * ``specialist``, ``nearest_capable``, ``min_travel``: leader-choice rules on
   :class:`formation_env.wrappers.LeaderSelectWrapper` (the paper's rule is ``specialist``);
-* a leader model directory (``policy.npz``, ``config.json`` from ``train_leader.py``).
-
+* a leader model directory (``policy.npz``, ``config.json`` from ``train_leader.py``);
 * ``oracle``: the privileged oracle (:mod:`formation_env.policies.oracle`, not deployable), and
   ``floor``: the tuned reference on the scenario without disturbances (the oracle's floor);
   both are added to every controller table (``--no-headroom`` leaves them out).
@@ -33,10 +32,12 @@ of :data:`analysis.stats.SEEDS`, from 30000) and reports the mean and 95% interv
 t over episodes) of: the episode-mean formation error, the mean tracking error, the minimum
 separation between reference points, the collision steps, the return (sum over steps of the
 agents' mean reward).  Controllers run all their episodes at once on the batched env
-(:mod:`baselines.rollout`) and get, in a second table, the benchmark's figures
-(:data:`BENCH_METRICS`, :func:`formation_env.analysis.metrics.separated_metrics`: steady tracking,
-re-formation, safety, effort) as IQM with 95% stratified-bootstrap intervals and a two-sided
-Wilcoxon signed-rank p-value against the first policy on the same seeds
+(:mod:`baselines.rollout`) and get, in a third table, diagnostic figures
+(:data:`BENCH_METRICS`, :func:`formation_env.analysis.metrics.separated_metrics`: steady tracking
+10 s after every switch, re-formation, safety, effort; not ``reform_peak_error``, the
+reference's own jump, nor ``collided``, counted in the first table) as IQM with 95%
+stratified-bootstrap intervals and a two-sided Wilcoxon signed-rank p-value against the first
+policy on the same seeds
 (:mod:`formation_env.analysis.stats`).  For leader choice: ``settle_time``, the episode's mean
 re-formation time over the switches that settled (formation error below the threshold, 0.2 m,
 and staying below until the next zone); ``settled``, the fraction of switches that settled (a
@@ -410,12 +411,12 @@ def task_table(all_rows: dict, classical=CLASSICAL_BASELINES, oracle="oracle") -
     present = [n for n in all_rows if n in classical]
     strongest = min(present, key=lambda n: score[n]["iqm"]) if present else None
     head = ["policy", "score [mm] IQM [95% CI]", "worst 5% [mm]", "max [mm]",
-            "settled formation RMS [mm]", "settled tracking RMS [mm]", "effort |a|",
+            "settled formation RMS [mm]", "settled tracking RMS [mm]", "effort RMS a_i",
             "re-form time [s]", "unsettled switches", "collided", "NaN", "p", "gap closed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, rows in all_rows.items():
         s = score[name]
-        parts = [tasks.summary([r[k] for r in rows]) for k in
+        parts = [tasks.summary([r[k] for r in rows], interval=False) for k in
                  ("settled_formation_rms", "settled_tracking_rms", "settled_effort",
                   "reform_time")]
         fails = int(np.nansum([r["reform_failures"] for r in rows]))
