@@ -140,9 +140,10 @@ def test_start_poses_all_or_none():
 
 
 def test_a_path_that_overflows_is_refused():
-    # found by tests/test_robustness_core.py: rate^4 overflows in the path's derivatives
+    # found by tests/test_robustness_core.py: rate^4 overflows in the path's derivatives;
+    # now out of the rate's range (issue 27, 6)
     refuse({**paper_raw(), "path": {"type": "lemniscate", "size": 8.0, "rate": 1e77}},
-           "path: ", "overflow")
+           "path.rate: ", "must be <= 100")
 
 
 def test_a_path_too_slow_for_floats_is_refused():

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from formation_env.checks import short
-from formation_env.core import formation, zones
+from formation_env.core import formation, spec, zones
 from formation_env.core.control import Gains
 from formation_env.core.robot import COULOMB_SMOOTHING, make_plant
 from formation_env.core.safety import SAFETY_MODES
@@ -132,10 +132,11 @@ class Number(Check):
 
 
 class Vector(Check):
-    def __init__(self, length, low=None, *, strict=False):
-        self.length, self.low, self.strict = length, low, strict
+    def __init__(self, length, low=None, *, strict=False, high=None):
+        self.length, self.low, self.strict, self.high = length, low, strict, high
         self.allowed = f"{length} numbers" + (f" {_bound(low, strict)}" if low is not None
-                                              else "")
+                                              else "") + (
+            f"{',' if low is not None else ''} <= {high:g}" if high is not None else "")
 
     def __call__(self, value, at):
         if not isinstance(value, (list, tuple)) or len(value) != self.length:
@@ -146,6 +147,8 @@ class Vector(Check):
                 at.item(i).fail(f"expected a finite number, got {short(x)}")
             if self.low is not None and (x <= self.low if self.strict else x < self.low):
                 at.item(i).fail(f"must be {_bound(self.low, self.strict)}, got {short(x)}")
+            if self.high is not None and x > self.high:
+                at.item(i).fail(f"must be <= {self.high:g}, got {short(x)}")
             out.append(float(x))
         return tuple(out)
 
@@ -153,9 +156,10 @@ class Vector(Check):
 class Interval(Vector):
     """``[low, high]`` with ``low <= high``: a range drawn from per robot and episode."""
 
-    def __init__(self, low=0.0):
-        super().__init__(2, low)
-        self.allowed = f"[low, high], low <= high, both >= {low}"
+    def __init__(self, low=0.0, high=None):
+        super().__init__(2, low, high=high)
+        self.allowed = f"[low, high], low <= high, both >= {low}" + (
+            f" and <= {high:g}" if high is not None else "")
 
     def __call__(self, value, at):
         lo, hi = super().__call__(value, at)
@@ -243,6 +247,8 @@ class Points(Check):
         arr = np.asarray(value, dtype=float)
         if not np.isfinite(arr).all():
             at.fail("must be finite")
+        if (np.abs(arr) > WORLD).any():
+            at.fail(f"must be within +-{WORLD:g} m")
         if (np.linalg.norm(np.diff(arr, axis=0), axis=1) <= 1e-6).any():
             at.fail("consecutive points must differ")
         return arr.tolist()
@@ -348,6 +354,14 @@ def read_table(cls, data, at: At, **extra):
 # --- the tables ----------------------------------------------------------------------------------
 
 _POSITIVE, _NON_NEGATIVE = Number(0.0), Number(0.0, strict=False)
+# Ranges that keep the state finite (tests/test_reward_property.py: any accepted scenario gives
+# finite states, rewards and reference actions): the physical parameters within a few orders
+# of magnitude of the paper's, positions within the world's bound.
+WORLD = spec.POSITION_BOUND  # m
+_COORD = Number(-WORLD, WORLD, strict=False)
+_EXTENT = Number(0.0, 2 * WORLD)  # a length or radius in the world
+_WEIGHT = Number(0.0, 1e6, strict=False)  # a reward weight
+_GAIN = Number(0.0, 1e4, strict=False)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -356,8 +370,9 @@ class Model:
 
     variant: str = key(Text(VARIANTS), "`corrected` (the errata applied) or the `paper`'s "
                        "literal, non-physical model", default="corrected")
-    mass: float = key(_POSITIVE, "m [kg]", default=10.0)
-    inertia: float = key(_POSITIVE, "I [kg m^2], about the point named by `inertia_about`",
+    mass: float = key(Number(0.1, 1e4, strict=False), "m [kg]", default=10.0)
+    inertia: float = key(Number(1e-3, 1e4, strict=False),
+        "I [kg m^2], about the point named by `inertia_about`",
                          default=5.0)
     inertia_about: str = key(
         Text(("com", "reference_point")), "the point `inertia` is about: `com` (axle "
@@ -367,12 +382,14 @@ class Model:
         Number(choices=(-1.0, 1.0)), "+1 corrected (erratum 5), -1 as printed in eq (9); "
         "default -1 for variant `paper`", default=1.0,
         auto=lambda v: -1.0 if v["variant"] == "paper" else 1.0)
-    wheel_radius: float = key(_POSITIVE, "r = alpha [m]", default=0.05)
-    half_axle: float = key(_POSITIVE, "R = delta [m]", default=0.5)
-    d: float = key(_POSITIVE, "d_r [m], reference point ahead of the axle", default=0.8)
-    body_radius: float = key(_POSITIVE, "m, disc around the axle midpoint used for collisions",
+    wheel_radius: float = key(Number(1e-3, 10.0, strict=False), "r = alpha [m]", default=0.05)
+    half_axle: float = key(Number(1e-2, 100.0, strict=False), "R = delta [m]", default=0.5)
+    d: float = key(Number(1e-2, 100.0, strict=False),
+        "d_r [m], reference point ahead of the axle", default=0.8)
+    body_radius: float = key(Number(0.0, 100.0),
+        "m, disc around the axle midpoint used for collisions",
                              default=0.55)
-    torque_limit: float = key(_POSITIVE, "N m per wheel", default=10.0)
+    torque_limit: float = key(Number(0.0, 1e5), "N m per wheel", default=10.0)
 
     def plant(self):
         """The reduced-model coefficients of these parameters (the controller's nominal model)."""
@@ -395,12 +412,12 @@ class Model:
 class Control:
     """Gains and the rules of leader switching (the controller's parameters)."""
 
-    k: tuple[float, float, float] = key(Vector(3, 0.0, strict=True),
+    k: tuple[float, float, float] = key(Vector(3, 0.0, strict=True, high=1e4),
                                         "backstepping gains k1, k2, k3", default=(1.0, 5.0, 2.0))
-    K: tuple[float, float] = key(Vector(2, 0.0, strict=True),
+    K: tuple[float, float] = key(Vector(2, 0.0, strict=True, high=1e4),
                                  "feedback-linearisation gains", default=(4.0, 4.0))
-    repulsion_gain: float = key(_NON_NEGATIVE, "K_a [1/s]", default=1.0)
-    repulsion_range: float = key(_POSITIVE, "L [m]", default=1.5)
+    repulsion_gain: float = key(_GAIN, "K_a [1/s]", default=1.0)
+    repulsion_range: float = key(Number(0.0, 100.0), "L [m]", default=1.5)
     reform_time: float = key(_NON_NEGATIVE, "s, the blend's duration: > 0 (at least dt) "
                              "exactly when `reform` is `blend`", default=0.0)
     reform: str = key(Text(REFORMS), "how the group re-forms at a switch: `exchange` the "
@@ -445,15 +462,16 @@ class Disturbance:
     """What the plant has and the controller does not know; each a ``[low, high]`` range drawn
     per robot and episode from the environment's seeded generator."""
 
-    payload: tuple[float, float] = key(Interval(-0.9), "fraction added to mass and inertia",
+    payload: tuple[float, float] = key(Interval(-0.9, 10.0), "fraction added to mass and inertia",
                                        default=(0.0, 0.0))
-    viscous: tuple[float, float] = key(Interval(), "N s/m per wheel", default=(0.0, 0.0))
-    coulomb: tuple[float, float] = key(Interval(), "N per wheel", default=(0.0, 0.0))
-    torque_bias: tuple[float, float] = key(Interval(), "fraction of torque_limit, random sign",
+    viscous: tuple[float, float] = key(Interval(0.0, 1e4), "N s/m per wheel", default=(0.0, 0.0))
+    coulomb: tuple[float, float] = key(Interval(0.0, 1e4), "N per wheel", default=(0.0, 0.0))
+    torque_bias: tuple[float, float] = key(Interval(0.0, 10.0),
+        "fraction of torque_limit, random sign",
                                            default=(0.0, 0.0))
-    torque_amplitude: tuple[float, float] = key(Interval(), "fraction of torque_limit",
+    torque_amplitude: tuple[float, float] = key(Interval(0.0, 10.0), "fraction of torque_limit",
                                                 default=(0.0, 0.0))
-    torque_frequency: tuple[float, float] = key(Interval(), "Hz", default=(0.1, 0.5))
+    torque_frequency: tuple[float, float] = key(Interval(0.0, 1e3), "Hz", default=(0.1, 0.5))
 
     @property
     def active(self) -> bool:
@@ -487,13 +505,13 @@ class Reward:
     reward paid for a capable leader; ``collision`` scales the crash penalty, in units of the
     best return an episode can have (``>= 1`` keeps a crash below every completed episode)."""
 
-    tracking: float = key(_NON_NEGATIVE, "per m^2 of own position error", default=1.0)
-    formation: float = key(_NON_NEGATIVE, "per m^2 of shape error", default=1.0)
-    separation: float = key(_NON_NEGATIVE, "per m^2 of intrusion below L", default=5.0)
-    collision: float = key(Number(1.0, strict=False),
+    tracking: float = key(_WEIGHT, "per m^2 of own position error", default=1.0)
+    formation: float = key(_WEIGHT, "per m^2 of shape error", default=1.0)
+    separation: float = key(_WEIGHT, "per m^2 of intrusion below L", default=5.0)
+    collision: float = key(Number(1.0, 1e6, strict=False),
                            "crash penalty in units of the best episode return, max_steps + 1",
                            default=1.0)
-    effort: float = key(_NON_NEGATIVE, "per unit squared normalised torque", default=0.01)
+    effort: float = key(_WEIGHT, "per unit squared normalised torque", default=0.01)
     task: float = key(Number(0.0, 1.0, strict=False),
                       "share of a step's reward paid while a capable robot leads the zone's "
                       "task", default=0.1)
@@ -523,10 +541,10 @@ class Robot:
 @dataclass(frozen=True, kw_only=True)
 class Zone:
     name: str = key(Text(), "unique; default `zone_<i>`", auto=lambda v: f"zone_{v['_index']}")
-    x: float = key(Number(), "m, left edge")
-    y: float = key(Number(), "m, bottom edge")
-    width: float = key(_POSITIVE, "m; the zone is [x, x + width) x [y, y + height)")
-    height: float = key(_POSITIVE, "m")
+    x: float = key(_COORD, "m, left edge")
+    y: float = key(_COORD, "m, bottom edge")
+    width: float = key(_EXTENT, "m; the zone is [x, x + width) x [y, y + height)")
+    height: float = key(_EXTENT, "m")
     task: str = key(Text(), "the skill the zone needs (default: the leader's first skill)",
                     default=None)
     leader: int = key(RobotRef(), "its specialist (default: the first robot with the task)",
@@ -585,18 +603,19 @@ _PATH_TYPE = Text(PATH_TYPES)
 @dataclass(frozen=True, kw_only=True)
 class LinePath:
     type: str = key(_PATH_TYPE, "`line`")
-    start: tuple[float, float] = key(Vector(2), "m, where the leader starts", default=(0.0, 0.0))
+    start: tuple[float, float] = key(Vector(2, -WORLD, high=WORLD),
+        "m, where the leader starts", default=(0.0, 0.0))
     heading: float = key(Number(), "rad", default=0.0)
-    speed: float = key(_POSITIVE, "m/s", default=0.5)
-    length: float = key(_POSITIVE, "m")
+    speed: float = key(Number(0.0, 100.0), "m/s", default=0.5)
+    length: float = key(_EXTENT, "m")
 
 
 @dataclass(frozen=True, kw_only=True)
 class CirclePath:
     type: str = key(_PATH_TYPE, "`circle`")
-    centre: tuple[float, float] = key(Vector(2), "m", default=(0.0, 0.0))
-    radius: float = key(_POSITIVE, "m")
-    speed: float = key(Number(nonzero=True), "m/s; negative: clockwise", default=0.5)
+    centre: tuple[float, float] = key(Vector(2, -WORLD, high=WORLD), "m", default=(0.0, 0.0))
+    radius: float = key(_EXTENT, "m")
+    speed: float = key(Number(-100.0, 100.0, nonzero=True), "m/s; negative: clockwise", default=0.5)
     phase: float = key(Number(), "rad, the start's angle about the centre", default=0.0)
     turns: float = key(_POSITIVE, "how many times round", default=1.0)
 
@@ -604,9 +623,9 @@ class CirclePath:
 @dataclass(frozen=True, kw_only=True)
 class LemniscatePath:
     type: str = key(_PATH_TYPE, "`lemniscate`")
-    centre: tuple[float, float] = key(Vector(2), "m", default=(0.0, 0.0))
-    size: float = key(_POSITIVE, "m, half the figure eight's width")
-    rate: float = key(Number(nonzero=True), "rad/s of the parameter", default=0.05)
+    centre: tuple[float, float] = key(Vector(2, -WORLD, high=WORLD), "m", default=(0.0, 0.0))
+    size: float = key(_EXTENT, "m, half the figure eight's width")
+    rate: float = key(Number(-100.0, 100.0, nonzero=True), "rad/s of the parameter", default=0.05)
     rotation: float = key(Number(), "rad", default=0.0)
     loops: float = key(_POSITIVE, "how many times round", default=1.0)
 
@@ -632,7 +651,7 @@ class Scenario:
     dt: float = key(Number(0.0, 1.0), "s per env step (torques held)", default=0.05)
     substeps: int = key(Number(1, 1000, strict=False, integer=True),
                         "integrator steps per env step", default=1)
-    duration: float | None = key(_POSITIVE, "s (default: the path's)", default=None)
+    duration: float | None = key(Number(0.0, 1e6), "s (default: the path's)", default=None)
     model: Model = key(Table(Model), "robot parameters", default_factory=Model)
     control: Control = key(Table(Control), "gains and switching rules",
                            default_factory=Control)
