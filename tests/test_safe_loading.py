@@ -383,3 +383,49 @@ def test_converting_a_trusted_pickle_keeps_the_statistics(tmp_path):
     vn = checkpoints.load_vecnormalize(npz, DummyVecEnv([lambda: formation_env.wrappers.
                                                           CentralizedWrapper("paper")]))
     assert np.array_equal(vn.obs_rms.var, venv.obs_rms.var) and not vn.training
+
+
+def _edit_config(model_dir, edit):
+    path = model_dir / "config.json"
+    cfg = json.loads(path.read_text())
+    edit(cfg)
+    path.write_text(json.dumps(cfg))
+
+
+def _edit_statistics(model_dir, edit):
+    path = model_dir / "vecnormalize.npz"
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    edit(arrays)
+    np.savez(path, **arrays)
+    _edit_config(model_dir, lambda c: c["files"].update({"vecnormalize.npz": {}}))
+
+
+@pytest.mark.parametrize("damage, fragment", [
+    (lambda d: _edit_config(d, lambda c: c.update(files=[1, 2])), "files: expected an object"),
+    (lambda d: _edit_config(d, lambda c: c.update(features=1)), "features: expected"),
+    (lambda d: _edit_config(d, lambda c: c.update(features="reference,evil")),
+     "features: expected"),
+    (lambda d: _edit_config(d, lambda c: c.update(scale="0.1")), "scale: expected a number"),
+    (lambda d: _edit_config(d, lambda c: c.update(base_observer={"observer_gain": "x"})),
+     "base_observer.observer_gain"),
+    (lambda d: _edit_config(d, lambda c: c["base_gains"].update(k=[1e308, 1, 1])),
+     "control.k[0]: must be <= 10000"),
+    (lambda d: (d / "config.json").write_text("[" * 100_000 + "]" * 100_000),
+     "nested too deeply"),
+    (lambda d: _edit_statistics(d, lambda a: a.update(obs_var=np.zeros_like(a["obs_var"]),
+                                                       epsilon=np.array(0.0))),
+     "epsilon: expected one number > 0"),
+    (lambda d: _edit_statistics(d, lambda a: a.update(obs_mean=a["obs_mean"][:-1],
+                                                       obs_var=a["obs_var"][:-1])),
+     "obs_mean: statistics of 28 observations, the model's are (29,)"),
+], ids=["files", "features-int", "features-unknown", "scale-text", "observer", "gains",
+        "nested", "epsilon", "obs-length"])
+def test_a_hostile_residual_config_is_a_clear_error(residual_dir, tmp_path, damage, fragment):
+    """Issue 27, 7: on the safe model path these were AttributeError, TypeError,
+    RecursionError, NaN then a torch error, or a broadcast error / silently absorbed."""
+    damage(residual_dir)
+    with pytest.raises(ValueError) as err:
+        _evaluate(residual_dir, tmp_path)
+    assert fragment in str(err.value), err.value
+    assert len(str(err.value)) < 500

@@ -222,7 +222,7 @@ def _latest_names(ckpt_dir: Path) -> set:
     """The files ``latest.json`` names now (never to be rewritten), or none."""
     try:
         info = json.loads((ckpt_dir / LATEST).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return set()
     if not isinstance(info, dict):
         return set()
@@ -306,7 +306,7 @@ def _names_in_use(directory: Path) -> set:
     """The files ``directory/config.json`` names (those a reader may be loading), or none."""
     try:
         cfg = json.loads((directory / "config.json").read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return set()
     if not isinstance(cfg, dict):
         return set()
@@ -455,19 +455,11 @@ def policy_arrays(model) -> dict:
 
 
 def is_model_dir(directory) -> bool:
-    """``directory`` holds a model: a ``config.json`` with a ``"policy"`` entry (data only), or
-    an earlier version's ``model.zip`` (refused on loading, with the command converting it)."""
+    """``directory`` looks like a model directory: it has a ``config.json`` (checked when the
+    model is loaded, :func:`model_dir_policy`) or an earlier version's ``model.zip`` (refused
+    on loading, with the command converting it)."""
     directory = Path(directory)
-    return (directory / "model.zip").is_file() or (
-        (directory / "config.json").is_file() and "policy" in _names_or_empty(directory))
-
-
-def _names_or_empty(directory: Path) -> dict:
-    try:
-        cfg = json.loads((directory / "config.json").read_text())
-    except (OSError, ValueError):
-        return {}
-    return cfg if isinstance(cfg, dict) else {}
+    return (directory / "model.zip").is_file() or (directory / "config.json").is_file()
 
 
 def model_dir_policy(directory, config=None) -> dict:
@@ -673,7 +665,8 @@ def read_bytes(path: Path) -> bytes:
 
 
 def read_json(path) -> dict:
-    """A JSON object from ``path``, or a :class:`CheckpointError` naming it."""
+    """A JSON object from ``path`` (at most 16 MiB, nested at most a few hundred levels), or a
+    :class:`CheckpointError` naming it."""
     path = Path(path)
     try:
         text = read_bytes(path).decode()
@@ -681,10 +674,14 @@ def read_json(path) -> dict:
         raise CheckpointError(f"{path}: not UTF-8 text (corrupted?): {e}") from e
     if not text.strip():
         raise CheckpointError(f"{path}: empty file (truncated?)")
+    if len(text) > 1 << 24:
+        raise CheckpointError(f"{path}: larger than 16 MiB; not a config or checkpoint record")
     try:
         obj = json.loads(text)
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path}: not valid JSON (truncated or corrupted?): {e}") from e
+    except RecursionError:
+        raise CheckpointError(f"{path}: nested too deeply") from None
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: expected a JSON object, got {type(obj).__name__}")
     return obj
@@ -906,7 +903,51 @@ def read_vecnormalize(path, record=None, recorded_in=None) -> dict:
                               f"{arrays['obs_var'].shape}")
     if (arrays["obs_var"] < 0).any() or (arrays["ret_var"] < 0).any():
         raise CheckpointError(f"{path}: negative variance")
+    for k in ("epsilon", "clip_obs", "clip_reward"):  # epsilon 0 and a variance 0: NaN
+        if arrays[k].shape != () or not float(arrays[k]) > 0:
+            raise CheckpointError(f"{path}: {k}: expected one number > 0, got "
+                                  f"{_short(arrays[k].tolist())}")
     return arrays
+
+
+def residual_config(config: dict, path) -> dict:
+    """The residual settings of a model directory's ``config.json`` (``path``), checked:
+    ``scale`` a number in (0, 10], ``features`` a comma-separated list of
+    :data:`formation_env.wrappers.FEATURES`, ``base_gains`` a table or absent,
+    ``base_observer`` a table of numbers or absent.  Returns ``config``."""
+    from formation_env.wrappers import FEATURES
+
+    for key in ("scale", "features"):
+        if key not in config:
+            raise CheckpointError(f"{path}: no {key!r} (not written by train_residual.py?)")
+    scale = config["scale"]
+    if not (isinstance(scale, (int, float)) and not isinstance(scale, bool)
+            and 0 < scale <= 10):
+        raise CheckpointError(f"{path}: scale: expected a number in (0, 10], got "
+                              f"{_short(scale)}")
+    features = config["features"]
+    if not isinstance(features, str) or any(
+            f not in FEATURES for f in (features.split(",") if features else ())):
+        raise CheckpointError(f"{path}: features: expected a comma-separated list of "
+                              f"{list(FEATURES)} (or \"\"), got {_short(features)}")
+    for key in ("base_gains", "base_observer"):
+        value = config.get(key)
+        if value is not None and not isinstance(value, dict):
+            raise CheckpointError(f"{path}: {key}: expected a table, got {_short(value)}")
+    for k, v in (config.get("base_observer") or {}).items():
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                and abs(v) < 1e6):
+            raise CheckpointError(f"{path}: base_observer.{k}: expected a finite number, got "
+                                  f"{_short(v)}")
+    return config
+
+
+def statistics_fit(arrays: dict, observation_space, path) -> None:
+    """The VecNormalize statistics ``arrays`` (of ``path``) are for observations of
+    ``observation_space``'s shape."""
+    if arrays["obs_mean"].shape != tuple(observation_space.shape):
+        raise CheckpointError(f"{path}: obs_mean: statistics of {arrays['obs_mean'].shape[0]} "
+                              f"observations, the model's are {observation_space.shape}")
 
 
 def load_vecnormalize(path, venv, record=None, recorded_in=None):
@@ -979,8 +1020,13 @@ def load_checkpoint(ckpt_dir, cls, venv=None, **kwargs):
 
 def model_file_record(directory, name, config=None):
     """The size/SHA-256 record of ``name`` in ``directory/config.json``, or None."""
-    config = read_json(Path(directory) / "config.json") if config is None else config
-    return (config.get("files") or {}).get(name)
+    path = Path(directory) / "config.json"
+    config = read_json(path) if config is None else config
+    files = config.get("files") or {}
+    if not isinstance(files, dict):
+        raise CheckpointError(f"{path}: files: expected an object of file records, got "
+                              f"{_short(files)}")
+    return files.get(name)
 
 
 def refuse_overwrite(ckpt_dir, resume: bool, overwrite: bool) -> None:

@@ -113,11 +113,7 @@ class ResidualModelPolicy:
         from stable_baselines3 import PPO
 
         model_dir = Path(model_dir)
-        cfg = load_config(model_dir)
-        for key in ("scale", "features"):
-            if key not in cfg:
-                raise checkpoints.CheckpointError(f"{model_dir / 'config.json'}: no {key!r} "
-                                                  f"(not written by train_residual.py?)")
+        cfg = checkpoints.residual_config(load_config(model_dir), model_dir / "config.json")
         features = cfg["features"].split(",") if cfg["features"] else ()
         space_env = ResidualParallelEnv(formation_env.parallel_env(scenario), cfg["scale"],
                                         features)  # for the model's spaces only
@@ -132,6 +128,7 @@ class ResidualModelPolicy:
         vn = checkpoints.read_vecnormalize(
             model_dir / name, record=checkpoints.model_file_record(model_dir, name, cfg),
             recorded_in=model_dir / "config.json")
+        checkpoints.statistics_fit(vn, self.model.observation_space, model_dir / name)
         self.obs_mean, self.obs_var = vn["obs_mean"], vn["obs_var"]
         self.clip_obs, self.epsilon = float(vn["clip_obs"]), float(vn["epsilon"])
         self.norm_obs = bool(vn["norm_obs"])
