@@ -36,7 +36,7 @@ TABLES = st.fixed_dictionaries({
     "model": st.fixed_dictionaries({}, optional={
         "mass": _in(0.1, 1e4), "inertia": _in(1e-3, 1e4), "wheel_radius": _in(1e-3, 10.0),
         "half_axle": _in(1e-2, 100.0), "d": _in(1e-2, 100.0), "body_radius": _in(1e-6, 100.0),
-        "torque_limit": _in(1e-6, 1e5)}),
+        "torque_limit": _in(1e-6, 1e7)}),
     "control": st.fixed_dictionaries({}, optional={
         "k": st.lists(_in(1e-6, 1e4), min_size=3, max_size=3),
         "K": st.lists(_in(1e-6, 1e4), min_size=2, max_size=2),
@@ -75,7 +75,7 @@ def _episode_is_finite(scenario):
             break
 
 
-@settings(max_examples=40, deadline=None, database=None,
+@settings(max_examples=60, deadline=None, database=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(TABLES)
 def test_any_accepted_scenario_gives_a_finite_episode(overrides):

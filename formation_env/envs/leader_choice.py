@@ -101,7 +101,7 @@ RENDER_FPS = 2  # frames are decisions, seconds apart
 
 def _non_negative(name, value):
     if isinstance(value, bool) or not (np.isreal(value) and np.isfinite(value) and value >= 0):
-        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+        raise ValueError(f"{name}: expected a finite number >= 0, got {checks.short(value)}")
     return float(value)
 
 
@@ -165,7 +165,7 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         self.settle_threshold = _non_negative("settle_threshold", settle_threshold)
         self.safe_distance = _non_negative("safe_distance", safe_distance)
         if not (np.isreal(length_scale) and length_scale > 0):
-            raise ValueError(f"length_scale: expected > 0, got {length_scale!r}")
+            raise ValueError(f"length_scale: expected > 0, got {checks.short(length_scale)}")
         self.length_scale = float(length_scale)
         self.w = {k: _non_negative(f"w_{k}", v) for k, v in (
             ("formation", w_formation), ("separation", w_separation), ("task", w_task),
@@ -235,7 +235,7 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
         """``(B,)``: the leader rule ``rule`` (one of :data:`RULES`) picks for each pending
         decision (0 where none pends)."""
         if rule not in RULES:
-            raise ValueError(f"rule: expected one of {list(RULES)}, got {rule!r}")
+            raise ValueError(f"rule: expected one of {list(RULES)}, got {checks.short(rule)}")
         return np.where(self._pending, self._candidates[rule], 0)
 
     def _decide(self, ids, old_leaders):
@@ -642,7 +642,7 @@ class LeaderSelectWrapper(gym.Env):
     def __init__(self, env="six_robots", render_mode=None, **kwargs):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode: expected None or one of "
-                             f"{self.metadata['render_modes']}, got {render_mode!r}")
+                             f"{self.metadata['render_modes']}, got {checks.short(render_mode)}")
         if generate.family(env) is None and not isinstance(env, (str, Path, Scenario)):
             raise ValueError(f"env: expected a scenario name, path, Scenario or mission family "
                              f"(the wrapper builds its own simulation), got {type(env).__name__}")
@@ -706,7 +706,7 @@ class LeaderSelectWrapper(gym.Env):
             index, integral = -1, False
         if not integral or not 0 <= index < self.num_robots:
             raise ValueError(f"action: expected a robot index 0..{self.num_robots - 1}, "
-                             f"got {action!r}")
+                             f"got {checks.short(action)}")
         decision = bool(self.venv._pending[0])
         obs, reward, term, trunc, infos = self.venv.step(np.array([index]))
         info = self._info(infos)

@@ -253,11 +253,12 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         EzPickle.__init__(self, scenario, render_mode, max_cycles, backend, info_mode,
                           **overrides)
         if info_mode not in INFO_MODES:
-            raise ValueError(f"info_mode: expected one of {list(INFO_MODES)}, got {info_mode!r}")
+            raise ValueError(f"info_mode: expected one of {list(INFO_MODES)}, got "
+                             f"{checks.short(info_mode)}")
         self.info_mode = info_mode
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode: expected None or one of {list(RENDER_MODES)}, "
-                             f"got {render_mode!r}")
+                             f"got {checks.short(render_mode)}")
         self.render_mode = render_mode
         self._max_cycles_arg = checks.max_cycles(max_cycles)
         simulation.choose_backend(backend)  # a bad value is refused before any work
@@ -314,14 +315,14 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         try:
             return self.observation_spaces[agent]
         except KeyError:
-            raise ValueError(f"agent: unknown agent {agent!r}; agents are "
+            raise ValueError(f"agent: unknown agent {checks.short(agent)}; agents are "
                              f"{self.possible_agents}") from None
 
     def action_space(self, agent):
         try:
             return self.action_spaces[agent]
         except KeyError:
-            raise ValueError(f"agent: unknown agent {agent!r}; agents are "
+            raise ValueError(f"agent: unknown agent {checks.short(agent)}; agents are "
                              f"{self.possible_agents}") from None
 
     # --- reset -----------------------------------------------------------------------------------
@@ -518,8 +519,8 @@ class FormationAECEnv(parallel_to_aec_wrapper):
         agent = self.agent_selection
         if self.terminations[agent] or self.truncations[agent]:
             if action is not None:
-                raise ValueError(f"actions[{agent!r}]: the agent is done; step(None) for it, "
-                                 f"or reset()")
+                raise ValueError(f"actions[{checks.short(agent)}]: the agent is done; step(None) "
+                                 f"for it, or reset()")
         else:
             checks.agent_action(action, agent)
         super().step(action)

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from formation_env.checks import short
-from formation_env.core import formation, spec, zones
+from formation_env.core import formation, zones
 from formation_env.core.control import Gains
 from formation_env.core.robot import COULOMB_SMOOTHING, make_plant
 from formation_env.core.safety import SAFETY_MODES
@@ -356,8 +356,9 @@ def read_table(cls, data, at: At, **extra):
 _POSITIVE, _NON_NEGATIVE = Number(0.0), Number(0.0, strict=False)
 # Ranges that keep the state finite (tests/test_reward_property.py: any accepted scenario gives
 # finite states, rewards and reference actions): the physical parameters within a few orders
-# of magnitude of the paper's, positions within the world's bound.
-WORLD = spec.POSITION_BOUND  # m
+# of magnitude of the paper's, positions within 1000 km (scaled benchmarks place thousands of
+# robots kilometres out; spec.POSITION_BOUND is the observations' scale, not a limit).
+WORLD = 1e6  # m
 _COORD = Number(-WORLD, WORLD, strict=False)
 _EXTENT = Number(0.0, 2 * WORLD)  # a length or radius in the world
 _WEIGHT = Number(0.0, 1e6, strict=False)  # a reward weight
@@ -389,7 +390,7 @@ class Model:
     body_radius: float = key(Number(0.0, 100.0),
         "m, disc around the axle midpoint used for collisions",
                              default=0.55)
-    torque_limit: float = key(Number(0.0, 1e5), "N m per wheel", default=10.0)
+    torque_limit: float = key(Number(0.0, 1e7), "N m per wheel", default=10.0)
 
     def plant(self):
         """The reduced-model coefficients of these parameters (the controller's nominal model)."""

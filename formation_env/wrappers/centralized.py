@@ -56,15 +56,15 @@ class CentralizedWrapper(gym.Env):
     def __init__(self, env="paper", residual=False, reward="mean", max_cycles=None,
                  render_mode=None, residual_kwargs=None, **overrides):
         if reward not in ("mean", "sum"):
-            raise ValueError(f"reward: expected 'mean' or 'sum', got {reward!r}")
+            raise ValueError(f"reward: expected 'mean' or 'sum', got {checks.short(reward)}")
         if render_mode not in (None, *RENDER_MODES):
             raise ValueError(f"render_mode: expected None or one of {list(RENDER_MODES)}, got "
-                             f"{render_mode!r}")
+                             f"{checks.short(render_mode)}")
         built = not isinstance(env, (str, Path, Scenario))
         if built and render_mode is not None and getattr(env, "render_mode", None) != render_mode:
             raise ValueError(f"render_mode: the env given renders "
-                             f"{getattr(env, 'render_mode', None)!r}; build it with "
-                             f"render_mode={render_mode!r} (or pass a scenario)")
+                             f"{checks.short(getattr(env, 'render_mode', None))}; build it with "
+                             f"render_mode={checks.short(render_mode)} (or pass a scenario)")
         self.env = _make_parallel(env, max_cycles, render_mode, residual, residual_kwargs,
                                   overrides)
         self.agents = list(self.env.possible_agents)

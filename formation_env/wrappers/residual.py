@@ -62,7 +62,8 @@ def _check_features(features):
     features = tuple(features)
     for f in features:
         if f not in FEATURES:
-            raise ValueError(f"features: unknown feature {f!r}; allowed: {list(FEATURES)}")
+            raise ValueError(f"features: unknown feature {checks.short(f)}; allowed: "
+                             f"{list(FEATURES)}")
     if len(set(features)) != len(features):
         raise ValueError(f"features: repeated entries in {list(features)}")
     return tuple(f for f in FEATURES if f in features)  # canonical order
@@ -75,19 +76,20 @@ class ResidualCore:
     def __init__(self, scenario, num_slots, scale=DEFAULT_SCALE, features=FEATURES,
                  disturbance_filter=0.5, integral_leak=5.0, observer_gain=0.0):
         if not np.isfinite(scale) or scale < 0:
-            raise ValueError(f"scale: expected a finite number >= 0, got {scale!r}")
+            raise ValueError(f"scale: expected a finite number >= 0, got {checks.short(scale)}")
         if not 0.0 < disturbance_filter <= 1.0:
             raise ValueError(f"disturbance_filter: expected a number in (0, 1], "
-                             f"got {disturbance_filter!r}")
+                             f"got {checks.short(disturbance_filter)}")
         if not integral_leak > 0:
-            raise ValueError(f"integral_leak: expected seconds > 0, got {integral_leak!r}")
+            raise ValueError(f"integral_leak: expected seconds > 0, got "
+                             f"{checks.short(integral_leak)}")
         self.scale = float(scale)
         self.features = _check_features(features)
         # > 0: the controller under the residual is the disturbance-observer one
         # (formation_env.policies.DisturbanceObserverPolicy): reference + gain * estimate
         if not np.isfinite(observer_gain) or observer_gain < 0:
             raise ValueError(f"observer_gain: expected a finite number >= 0, got "
-                             f"{observer_gain!r}")
+                             f"{checks.short(observer_gain)}")
         if observer_gain and "disturbance" not in self.features:
             raise ValueError("observer_gain: needs the 'disturbance' feature (its estimate)")
         self.observer_gain = float(observer_gain)
