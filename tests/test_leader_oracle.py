@@ -228,3 +228,15 @@ def test_teacher_cloning_and_the_evaluation_tables(tmp_path):
     assert "| gap_closed |" in table and "| oracle |" in table
     rows = json.loads((tmp_path / "eval" / "results.json").read_text())["missions"]
     assert rows[0]["best_rule"]["rule"] in evaluate_leader.RULES
+
+
+def test_the_v1_env_id_carries_two_upcoming_zones():
+    import gymnasium
+
+    import formation_env  # noqa: F401  (registers the ids)
+
+    env = gymnasium.make("formation_env/LeaderSelect-v1", max_cycles=400)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (8 * 6 + 4 + 4 + 2 * (6 + 4 + 2),) and info["zone"] == "NE"
+    assert env.unwrapped.venv.lookahead == 2
+    env.close()

@@ -143,7 +143,9 @@ class LeaderSelectVecEnv(gym.vector.VectorEnv):
     ``seed``: the seed of the first ``reset()`` without one (env ``b`` gets ``seed + b``);
     ``max_cycles``: simulation steps per episode (None: the scenario's ``max_steps``);
     ``autoreset``: reset an ended environment in the same step (False: it stays ended until
-    :meth:`reset`, the single-env view).
+    :meth:`reset`, the single-env view); ``lookahead`` (0-4): upcoming zones in the
+    observation, each time over ``time_scale`` [s]; ``reward``: ``"shaped"`` (default) or
+    ``"reform_time"`` (see the module docstring).
 
     ``scenario`` may be a mission family (``"generated"`` or a
     :class:`scenario.generate.MissionFamily`): its missions keep the robot count, zones and
