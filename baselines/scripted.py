@@ -149,14 +149,14 @@ def make_env(args, render_mode=None):
         overrides = merge_overrides(overrides,
                                     {"control": {"slot_assignment": args.slot_assignment}})
     return formation_env.parallel_env(args.scenario, render_mode=render_mode,
-                                      max_cycles=args.max_steps, **overrides)
+                                      max_cycles=args.max_steps, info_mode="full", **overrides)
 
 
 def _sample(env, infos) -> dict:
     """One row of the trajectory from the infos of every agent (and the simulation's reference
     poses, float64, which infos do not carry)."""
     names = env.possible_agents
-    first = infos[names[0]]
+    first = env.unwrapped.info_names(infos[names[0]])
     zone_names = [z.name for z in env.unwrapped.scenario.zones]
     reference_pose, _ = env.unwrapped.sim.references()
     pose = np.array([infos[a]["pose"] for a in names])
@@ -169,8 +169,8 @@ def _sample(env, infos) -> dict:
         active_zone=_zone_index(first["active_zone"], zone_names),
         separation=metrics.pairwise_distances(pose[:, :2]),
         tracking_error=np.array([infos[a]["tracking_error"] for a in names]),
-        formation_error=first["formation_error"],
-        collision=first["collision"],
+        formation_error=infos[names[0]]["formation_error"],
+        collision=infos[names[0]]["collision"],
     )
 
 
@@ -191,6 +191,9 @@ def record_episode(env, policy, seed, progress=True, frame_every=None):
     """
     from tqdm import tqdm
 
+    if env.unwrapped.info_mode != "full":
+        raise ValueError("record_episode: needs the switch events' names, an env made with "
+                         "info_mode='full'")
     names = env.possible_agents
     obs, infos = env.reset(seed=seed)
     rows, torques, events, frames = [_sample(env, infos)], [], [], []

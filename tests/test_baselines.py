@@ -64,7 +64,7 @@ task = "{skills[1]}"
 
 def env_reference(scenario, **overrides):
     """What the env itself reports over an episode of the ReferencePolicy (seed 0)."""
-    env = formation_env.parallel_env(scenario, **overrides)
+    env = formation_env.parallel_env(scenario, info_mode="full", **overrides)
     policy = formation_env.ReferencePolicy(env)
     obs, infos = env.reset(seed=0)
     steps = [infos["robot_0"]]

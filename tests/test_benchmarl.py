@@ -10,6 +10,14 @@ import warnings
 
 import numpy as np
 import pytest
+from episodes import (
+    SCENARIO,
+    SEED,
+    STEPS,
+    check_torchrl_episode,
+    reference_episode,
+    torchrl_episode,
+)
 
 import formation_env
 from formation_env import extras
@@ -226,3 +234,14 @@ def test_reference_refuses_the_barrier_filter(tmp_path):
     with pytest.raises(ValueError, match="--scenario: .*control.safety = 'cbf'"):
         benchmarl_baselines.main(["reference", "--scenario", str(path), "--episodes", "1",
                                   "--out", str(tmp_path / "out")])
+
+
+@needs_benchmarl
+def test_whole_episode_through_the_task_env():
+    """The TorchRL env a FormationTask gives BenchMARL, for a whole episode of the paper's
+    controller: both switches, the end and the reset after it, with the infos passed on."""
+    ref = reference_episode()
+    task = FormationTask.from_scenario(SCENARIO, info_keys=("leader", "zone", "switch_events"))
+    env = task.get_env_fun(num_envs=1, continuous_actions=True, seed=SEED, device="cpu")()
+    td = torchrl_episode(env, STEPS + 5)
+    check_torchrl_episode(td, ref)

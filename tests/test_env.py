@@ -101,8 +101,10 @@ def test_state(scenario):
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_500_steps_deterministic(scenario):
     """parallel_seed_test only compares one step; this compares 500, bit for bit."""
-    a = rollout(parallel_env(scenario, terminate_on_collision=False), seed=7, steps=500)
-    b = rollout(parallel_env(scenario, terminate_on_collision=False), seed=7, steps=500)
+    a = rollout(parallel_env(scenario, terminate_on_collision=False, info_mode="full"), seed=7,
+                steps=500)
+    b = rollout(parallel_env(scenario, terminate_on_collision=False, info_mode="full"), seed=7,
+                steps=500)
     assert len(a) == len(b) == 501
     for step_a, step_b in zip(a, b, strict=True):
         assert data_equivalence(step_a, step_b)
@@ -212,7 +214,7 @@ def test_reference_policy_reproduces_the_paper_run():
     """From observations alone the policy equals the core's built-in controller, step by step
     and over the whole trajectory; with it the paper's Fig. 5 run completes: zones A, B, C led
     by red, green, pink, no collision, ended by termination at the path's end."""
-    e = parallel_env("paper")
+    e = parallel_env("paper", info_mode="full")
     obs, infos = e.reset(seed=0)
     policy = formation_env.ReferencePolicy(e)
     core = Simulation("paper", 1)
@@ -276,7 +278,7 @@ def test_reference_policy_on_batched_arrays():
 
 
 def test_infos_hold_the_documented_figures():
-    e = parallel_env("paper")
+    e = parallel_env("paper", info_mode="full")
     obs, infos = e.reset(seed=0)
     keys = {"pose", "velocity", "zone", "active_zone", "leader", "min_separation", "collision",
             "tracking_error", "formation_error", "task_led", "switch_events"}
@@ -305,7 +307,7 @@ def test_infos_hold_the_documented_figures():
 
 
 def test_fresh_objects_every_step():
-    e = parallel_env("paper")
+    e = parallel_env("paper", info_mode="full")
     obs0, info0 = e.reset(seed=0)
     obs1, _, _, _, info1 = e.step({a: np.zeros(2, np.float32) for a in e.agents})
     assert obs0["robot_0"] is not obs1["robot_0"]

@@ -14,7 +14,8 @@ pytest.importorskip("numba")
 
 def plain_episode(scenario, seed, max_cycles, **overrides):
     """Per-step infos of robot_0 of the plain env under ReferencePolicy."""
-    env = formation_env.parallel_env(scenario, max_cycles=max_cycles, **overrides)
+    env = formation_env.parallel_env(scenario, max_cycles=max_cycles, info_mode="full",
+                                     **overrides)
     policy = ReferencePolicy(env)
     obs, _ = env.reset(seed=seed)
     rows = []
@@ -96,7 +97,7 @@ def test_robot_order_reset_option():
     # robot order[k] is dealt slot k (2, 0, 1 in slots 0, 1, 2), then zone A's specialist
     # (robot 0) swaps into slot 0 with robot 2: slots 0, 1, 2 hold robots 0, 2, 1
     np.testing.assert_array_equal(poses[[0, 2, 1]], base)
-    assert infos["robot_0"]["leader"] == plain["robot_0"]["leader"] == "robot_0"  # zone A's
+    assert infos["robot_0"]["leader"] == plain["robot_0"]["leader"] == 0  # zone A's, robot_0
     for bad in ([0, 1], [0, 0, 1], [0, 1, 3], "abc", [0.5, 1, 2]):
         with pytest.raises(ValueError, match=r"options\['robot_order'\]: expected a permutation"):
             env.reset(seed=0, options={"robot_order": bad})

@@ -157,3 +157,31 @@ def test_cli_checkpoint_resume_evaluate(tmp_path):
 
 if __name__ == "__main__":
     print(json.dumps(smoke(Path(sys.argv[1]))))
+
+
+def test_whole_episode_through_rllibs_env():
+    """The env every RLlib env runner builds (``train_rllib.env_creator``: RLlib's
+    ``ParallelPettingZooEnv``) for a whole episode of the paper's controller with the default
+    infos: both switches, the end (``__all__``) and a reset after it."""
+    from episodes import SCENARIO, SEED, STEPS, check_infos, controller, reference_episode
+
+    from training import train_rllib as T
+
+    ref = reference_episode()
+    env = T.env_creator({"scenario": SCENARIO, "max_cycles": None})
+    act = controller()
+    obs, _ = env.reset(seed=SEED)
+    agents = list(env.possible_agents)
+    rows, rewards, ends = [], [], []
+    for _ in range(STEPS):
+        actions = act(np.stack([obs[a] for a in agents]))
+        obs, rew, term, trunc, infos = env.step(dict(zip(agents, actions, strict=True)))
+        rows.append(infos["robot_0"])
+        rewards.append([rew[a] for a in agents])
+        ends.append(term["__all__"] or trunc["__all__"])
+    check_infos([r["leader"] for r in rows], [r["zone"] for r in rows],
+                [r["switch_events"] for r in rows])
+    np.testing.assert_array_equal(np.array(rewards), ref.rewards)
+    assert [k for k, e in enumerate(ends) if e] == [STEPS - 1] and term["__all__"]
+    obs, _ = env.reset(seed=SEED)
+    np.testing.assert_array_equal(np.stack([obs[a] for a in agents]), ref.first_obs)

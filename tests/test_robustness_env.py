@@ -588,8 +588,8 @@ def episode(seed, steps=600):
         rows["tracking_error"].append([infos[a]["tracking_error"] for a in names])
         rows["min_separation"].append(first["min_separation"])
         rows["formation_error"].append(first["formation_error"])
-        rows["leader"].append(names.index(first["leader"]))
-        rows["switches"].append(len(first["switch_events"]))
+        rows["leader"].append(first["leader"])  # numeric infos (the default): an index
+        rows["switches"].append(first["switch_events"])
         rows["ends"].append((terms[names[0]], truncs[names[0]]))
         rows["disturbance"].append(env.unwrapped.sim.disturbance[0].copy())
         if not env.agents:

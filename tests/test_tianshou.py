@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from episodes import SCENARIO, check_infos, reference_episode
+from episodes import STEPS as EPISODE_STEPS
 
 import formation_env
 from formation_env import extras
@@ -60,11 +62,11 @@ class ControllerPolicy(Policy):
         return Batch(act=self.controller.act(np.asarray(batch.obs)))
 
 
-def _tianshou_episode(make_aec):
+def _tianshou_episode(make_aec, buffer_size=1000):
     env = PettingZooEnv(make_aec())
     policy = MultiAgentPolicy({agent: ControllerPolicy(env) for agent in env.agents})
     venv = DummyVectorEnv([lambda: PettingZooEnv(make_aec())])
-    collector = Collector(policy, venv, VectorReplayBuffer(1000, 1))
+    collector = Collector(policy, venv, VectorReplayBuffer(buffer_size, 1))
     collector.reset()
     stats = collector.collect(n_episode=1)
     buffer = collector.buffer
@@ -161,3 +163,72 @@ def test_ppo_per_robot_collects_and_updates():
         after = list(algorithm.get_algorithm(a).policy.parameters())
         assert any(not torch.equal(x, y) for x, y in zip(after, before[a])), a
         assert all(torch.isfinite(x).all() for x in after), a
+
+
+@needs_tianshou
+def test_whole_episode_through_the_collector():
+    """README's line, ``PettingZooEnv(formation_env.env("paper"))``, for a whole episode: both
+    switches and the end, the infos in Tianshou's buffer (before infos were numeric by default,
+    the first switch failed: ``setting an array element with a sequence``)."""
+    ref = reference_episode()
+    agents, stats, data = _tianshou_episode(lambda: formation_env.env(SCENARIO), 4000)
+    n = len(agents)
+    assert stats.n_collected_episodes == 1 and len(data) == n * EPISODE_STEPS
+    np.testing.assert_array_equal(data.rew[n - 1::n], ref.rewards)
+    assert list(np.nonzero(data.terminated)[0]) == [n * EPISODE_STEPS - 1]
+    # each turn's info is the next robot's: the cycle's infos after its last robot acted
+    info = data.info
+    cycle = slice(n - 1, None, n)
+    check_infos(info.leader[cycle], info.zone[cycle], info.switch_events[cycle])
+    assert all(np.isfinite(np.asarray(info[k], float)).all() for k in info.get_keys())
+
+
+@needs_tianshou
+def test_ppo_collects_a_whole_episode_and_updates():
+    """PPO per robot on the residual env (a small residual on the paper's controller, so the
+    formation crosses both switches under an untrained policy), one whole episode per update:
+    the buffer passes Tianshou's NaN check (names as ``None`` made it ``MalformedBufferError``)."""
+    import torch
+    from pettingzoo.utils import parallel_to_aec
+    from tianshou.algorithm import PPO
+    from tianshou.algorithm.modelfree.reinforce import ProbabilisticActorPolicy
+    from tianshou.algorithm.multiagent.marl import MultiAgentOnPolicyAlgorithm
+    from tianshou.algorithm.optim import AdamOptimizerFactory
+    from tianshou.trainer import OnPolicyTrainerParams
+    from tianshou.utils.net.common import Net
+    from tianshou.utils.net.continuous import ContinuousActorProbabilistic, ContinuousCritic
+
+    from formation_env.wrappers import ResidualWrapper
+
+    torch.manual_seed(0)
+
+    def make():
+        return PettingZooEnv(parallel_to_aec(ResidualWrapper(
+            formation_env.parallel_env(SCENARIO), scale=0.05)))
+
+    env = make()
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+    def ppo():
+        actor = ContinuousActorProbabilistic(
+            preprocess_net=Net(state_shape=obs_dim, hidden_sizes=[16]), action_shape=act_dim)
+        critic = ContinuousCritic(preprocess_net=Net(state_shape=obs_dim, hidden_sizes=[16]))
+        policy = ProbabilisticActorPolicy(
+            actor=actor, dist_fn=lambda loc_scale: torch.distributions.Independent(
+                torch.distributions.Normal(*loc_scale), 1), action_space=env.action_space,
+            observation_space=env.observation_space, action_scaling=False)
+        return PPO(policy=policy, critic=critic, optim=AdamOptimizerFactory(lr=1e-3))
+
+    algorithm = MultiAgentOnPolicyAlgorithm(algorithms=[ppo() for _ in env.agents], env=env)
+    buffer = VectorReplayBuffer(4000, 1)
+    collector = Collector(algorithm, DummyVectorEnv([make]), buffer)
+    turns = len(env.agents) * EPISODE_STEPS  # one whole episode per collection step
+    info = algorithm.run_training(OnPolicyTrainerParams(
+        training_collector=collector, max_epochs=1, epoch_num_steps=turns,
+        collection_step_num_env_steps=turns, batch_size=turns, update_step_num_repetitions=1,
+        test_collector=None, verbose=False, show_progress=False,
+        multi_agent_return_reduction=lambda r: r.mean(-1)))
+    assert info.train_step == turns and info.update_step == 1
+    events = np.asarray(buffer.info.switch_events[:turns])
+    assert int(events[len(env.agents) - 1::len(env.agents)].sum()) == 2  # A -> B -> C
+    assert buffer.terminated[:turns].nonzero()[0].tolist() == [turns - 1]

@@ -1,6 +1,7 @@
 """TorchRL takes the env as it is: ``PettingZooWrapper`` and ``check_env_specs`` on every
-built-in scenario with ``info_mode="numeric"`` (torchrl is in the ``dev`` and ``torchrl``
-extras; skipped where it is not installed)."""
+built-in scenario with the default infos, and a whole episode through both switches and past
+the end (torchrl is in the ``dev`` and ``torchrl`` extras; skipped where it is not installed;
+also run in the BenchMARL venv's torchrl 0.11, .ci/benchmarl.sh)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import pytest
 torchrl = pytest.importorskip("torchrl")
 
 import torch  # noqa: E402
+from episodes import STEPS, check_torchrl_episode, reference_episode, torchrl_episode  # noqa: E402
 from torchrl.envs import PettingZooWrapper  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
@@ -21,8 +23,7 @@ warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
 
 
 def _wrapped(scenario, **kwargs):
-    return PettingZooWrapper(formation_env.parallel_env(scenario, info_mode="numeric", **kwargs),
-                             return_state=True)
+    return PettingZooWrapper(formation_env.parallel_env(scenario, **kwargs), return_state=True)
 
 
 @pytest.mark.parametrize("scenario", formation_env.builtin_scenarios())
@@ -39,11 +40,20 @@ def test_pettingzoo_wrapper_and_check_env_specs(scenario):
     assert bool(td["next", "truncated"][-1]) and not td["next", "truncated"][:-1].any()
 
 
+def test_whole_episode_with_the_default_infos():
+    """Both switches, the end and the reset after it, with ``parallel_env("paper")`` as it is
+    (before infos were numeric by default, this failed: ``new(): invalid data type 'str'``)."""
+    ref = reference_episode()
+    td = torchrl_episode(_wrapped("paper"), STEPS + 5)
+    assert td.batch_size == (STEPS + 5,)
+    check_torchrl_episode(td, ref)
+
+
 def test_numeric_infos_encode_the_full_ones():
     """Same episode, both modes: indices for names, a count for the event list, all else
     equal."""
-    full, num = formation_env.parallel_env("paper"), formation_env.parallel_env(
-        "paper", info_mode="numeric")
+    full, num = formation_env.parallel_env("paper", info_mode="full"), formation_env.parallel_env(
+        "paper")  # the default: numeric
     policy = formation_env.ReferencePolicy(full)
     obs, fi = full.reset(seed=3)
     _, ni = num.reset(seed=3)
@@ -65,6 +75,9 @@ def test_numeric_infos_encode_the_full_ones():
                   "formation_error", "task_led"):
             assert n[k] == f[k], k
         assert all(isinstance(v, (int, float, bool, tuple)) for v in n.values())
+        assert num.unwrapped.info_names(n) == {k: f[k] for k in ("zone", "active_zone",
+                                                                 "leader")}
+        assert full.unwrapped.info_names(f) == num.unwrapped.info_names(n)
     assert switches == 2  # A -> B -> C
 
 

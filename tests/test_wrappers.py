@@ -34,7 +34,7 @@ FAST_LEADER = dict(env="paper", path={"speed": 2.0}, robots=[
 @pytest.mark.parametrize("features", [(), ("reference", "disturbance", "integral")])
 def test_zero_residual_is_reference_policy_bit_for_bit(features):
     # 320 steps include the zone switch at t = 13.6 s and its re-formation transient
-    plain = formation_env.parallel_env("paper_disturbed", max_cycles=320)
+    plain = formation_env.parallel_env("paper_disturbed", max_cycles=320)  # numeric infos
     policy = formation_env.ReferencePolicy(plain)
     wrapped = ResidualWrapper(formation_env.parallel_env("paper_disturbed", max_cycles=320),
                               scale=0.5, features=features)
@@ -47,7 +47,7 @@ def test_zero_residual_is_reference_policy_bit_for_bit(features):
         actions = policy(o1)
         o1, r1, t1, tr1, i1 = plain.step(actions)
         o2, r2, t2, tr2, i2 = wrapped.step(zero)
-        switches += len(i1["robot_0"]["switch_events"])
+        switches += i1["robot_0"]["switch_events"]
         for a in plain.possible_agents:
             assert np.array_equal(o1[a], o2[a][:k])
             assert r1[a] == r2[a] and t1[a] == t2[a] and tr1[a] == tr2[a]

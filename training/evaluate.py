@@ -368,7 +368,7 @@ def save_plots(policy, scenario, out: Path, seed: int, max_cycles=None):
     from baselines.scripted import record_episode
     from formation_env.analysis import metrics, plotting
 
-    env = formation_env.parallel_env(scenario, max_cycles=max_cycles)
+    env = formation_env.parallel_env(scenario, max_cycles=max_cycles, info_mode="full")
     kind = kind_of(policy)
     pol = make_control_policy(policy, kind, env)
     pol.reset()

@@ -125,7 +125,7 @@ Episode end
 Arguments
 ---------
 ``parallel_env(scenario="paper", render_mode=None, max_cycles=None, backend=None,
-info_mode="full", **overrides)`` and ``env(...)`` (AEC) take:
+info_mode="numeric", **overrides)`` and ``env(...)`` (AEC) take:
 
 * ``scenario``: a built-in name (``formation_env.builtin_scenarios()``), a path to a TOML/YAML
   file, or a :class:`formation_env.Scenario`.
@@ -137,9 +137,10 @@ info_mode="full", **overrides)`` and ``env(...)`` (AEC) take:
 * ``backend``: ``"auto"`` (numba's compiled step when the ``fast`` extra is installed, else
   numpy), ``"numpy"`` or ``"numba"``; ``None`` reads ``FORMATION_ENV_BACKEND``, else ``"auto"``.
   Both give the same numbers bit for bit (``backends/numba/step.py``); numba is faster.
-* ``info_mode``: ``"full"`` (the infos below, with names and event lists) or ``"numeric"``
-  (the same keys, every value a number: for TorchRL's ``PettingZooWrapper`` and BenchMARL,
-  which turn each info value into a tensor).  See Infos.
+* ``info_mode``: ``"numeric"`` (the default: every info value a number of a fixed type, which
+  every client takes: TorchRL, BenchMARL, AgileRL's vector env, Tianshou, RLlib) or ``"full"``
+  (zone and agent names and the switch events' dicts, for scripts that read them, e.g. the
+  scripted baseline).  See Infos.
 * ``**overrides``: scenario keys to replace, e.g. ``dt=0.02`` or
   ``control={"reform_time": 2.0}`` (see :func:`formation_env.load_scenario`).
 
@@ -155,30 +156,33 @@ slot and start pose (skills and names stay with the robots).  A bad value raises
 
 Infos
 -----
-Each agent's info (a fresh dict every call) holds:
+Each agent's info (a fresh dict every call) holds, by default (``info_mode="numeric"``), numbers
+whose type never changes from step to step or from env to env (so that vector envs can stack
+them and TorchRL can turn them into tensors):
 
 =====================  ================================================================
-``pose``               ``(x, y, theta)`` of the robot's reference point ``P``
-``velocity``           ``(v, omega)``
-``zone``               name of the zone the formation centre is in, or ``None``
-``active_zone``        name of the zone whose formation holds (the last one entered)
-``leader``             agent name of the current leader
-``min_separation``     smallest distance between reference points [m]
+``pose``               ``(x, y, theta)`` of the robot's reference point ``P`` (floats)
+``velocity``           ``(v, omega)`` (floats)
+``zone``               index of the zone the formation centre is in, ``-1`` outside every zone
+``active_zone``        index of the zone whose formation holds (the last one entered), or
+                       ``-1`` before the first
+``leader``             index ``i`` of the current leader (agent ``robot_<i>``)
+``min_separation``     smallest distance between reference points at this step [m]
 ``collision``          any two robot bodies overlap (bool)
 ``tracking_error``     this robot's ``|P - P_ref|`` [m]
 ``formation_error``    RMS follower shape error [m] (shared)
 ``task_led``           the active zone's task is led by a capable robot (bool)
-``switch_events``      leader switches during this step: dicts with ``time``, ``step``,
-                       ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader`` (agent names)
+``switch_events``      the number of leader switches during this step (int)
 =====================  ================================================================
 
-With ``info_mode="numeric"`` the keys are the same and every value is a number or a tuple of
-numbers, with a fixed type step after step: ``zone`` and ``active_zone`` are zone indices
-(``-1``: none; names in ``env.unwrapped.scenario.zones``), ``leader`` is the robot index
-(``robot_<i>``), and ``switch_events`` is the number of switches during this step.  The
-default stays ``"full"`` because these keys are public API: code comparing ``leader`` with an
-agent name (the scripted baseline, ``training/evaluate.py``) would silently compare unequal
-against an index.
+Names: zone ``k`` is ``env.unwrapped.scenario.zones[k].name``, and
+``env.unwrapped.info_names(info)`` gives ``{"zone", "active_zone", "leader"}`` of an info as
+names (``None`` for ``-1``).  With ``info_mode="full"`` the keys are the same but ``zone`` and
+``active_zone`` are zone names or ``None``, ``leader`` the agent name, and ``switch_events`` a
+list of dicts with ``time``, ``step``, ``from_zone``, ``to_zone``, ``old_leader`` and
+``new_leader`` (names), one per switch of this step.  These types change within an episode
+(``None``, then a name; an empty list, then a list of dicts), which AgileRL's vector env,
+Tianshou's buffer and TorchRL refuse: ``"full"`` is for scripts that read the names.
 
 Registration
 ------------
@@ -202,6 +206,10 @@ Version history
   terminal crash penalty of ``w_collision (max_steps + 1)`` for every agent; the ``collision``
   weight is now in units of the best episode return (default 1, was 2000 per step) and must be
   ``>= 1``, ``task`` a share in ``[0, 1]``.  Name ``formation_v1``.
+* v1, infos (issue 29; package 0.2.0): the default ``info_mode`` is ``"numeric"`` (numbers of
+  fixed types, above), so that every client takes the default env; the previous default, with
+  names and event lists, is ``info_mode="full"``.  Dynamics, spaces and rewards are unchanged,
+  so the id stays ``-v1``.
 """
 
 from __future__ import annotations
@@ -228,7 +236,7 @@ RENDER_MODES = ("human", "rgb_array")
 MAX_RENDER_FPS = 60
 POSITION_BOUND = spec.POSITION_BOUND  # m, world positions in the state vector
 RESET_OPTIONS = ("poses", "scenario", "robot_order")  # the reset options this env supports
-INFO_MODES = ("full", "numeric")  # numeric: every info value a number (TorchRL, BenchMARL)
+INFO_MODES = ("numeric", "full")  # numeric (default): numbers of fixed types; full: names
 
 
 def agent_names(num_robots: int) -> list[str]:
@@ -249,7 +257,7 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
     }
 
     def __init__(self, scenario="paper", render_mode=None, max_cycles=None, backend=None,
-                 info_mode="full", **overrides):
+                 info_mode="numeric", **overrides):
         EzPickle.__init__(self, scenario, render_mode, max_cycles, backend, info_mode,
                           **overrides)
         if info_mode not in INFO_MODES:
@@ -434,7 +442,7 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
             formation_error=float(m["formation_error"][0]),
             task_led=bool(m["task_led"][0]),
         )
-        if self.info_mode == "numeric":  # the same keys, names as indices (see the docstring)
+        if self.info_mode == "numeric":  # fixed types: names as indices (see the docstring)
             shared.update(zone=int(sim.current_zone[0]), active_zone=int(sim.active_zone[0]),
                           leader=int(sim.leader[0]))
             return {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
@@ -446,6 +454,21 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         return {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
                         tracking_error=err, switch_events=[dict(e) for e in switches])
                 for a, row, err in zip(names, state, tracking, strict=True)}
+
+    def info_names(self, info):
+        """The names in one agent's info: ``{"zone", "active_zone", "leader"}`` as zone names
+        (``None`` outside every zone / before the first) and the leader's agent name.  Takes an
+        info of either ``info_mode``."""
+        out = {}
+        for key in ("zone", "active_zone"):
+            value = info[key]
+            if isinstance(value, str) or value is None:  # info_mode="full"
+                out[key] = value
+            else:
+                out[key] = self.sim.zone_names[int(value)]  # NO_ZONE (-1) -> None
+        leader = info["leader"]
+        out["leader"] = leader if isinstance(leader, str) else self.possible_agents[int(leader)]
+        return out
 
     def state(self):
         """Global state for centralised critics (layout in the module docstring)."""
@@ -501,7 +524,7 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
 
 
 def parallel_env(scenario="paper", render_mode=None, max_cycles=None, backend=None,
-                 info_mode="full", **overrides):
+                 info_mode="numeric", **overrides):
     """The formation env as a PettingZoo ``ParallelEnv`` (see the module docstring)."""
     return FormationParallelEnv(scenario, render_mode=render_mode, max_cycles=max_cycles,
                                 backend=backend, info_mode=info_mode, **overrides)
@@ -535,8 +558,8 @@ class FormationOrderEnforcingWrapper(OrderEnforcingWrapper):
         super().step(action)
 
 
-def env(scenario="paper", render_mode=None, max_cycles=None, backend=None, info_mode="full",
-        **overrides):
+def env(scenario="paper", render_mode=None, max_cycles=None, backend=None,
+        info_mode="numeric", **overrides):
     return FormationOrderEnforcingWrapper(FormationAECEnv(parallel_env(
         scenario, render_mode=render_mode, max_cycles=max_cycles, backend=backend,
         info_mode=info_mode, **overrides)))
