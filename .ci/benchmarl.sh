@@ -33,6 +33,9 @@ print(f"benchmarl {benchmarl.__version__}, torchrl {torchrl.__version__}, "
       f"tensordict {tensordict.__version__}, tianshou {tianshou.__version__}, "
       f"torch {torch.__version__}")
 PY
+    # the project too, so that the venv is usable after `setup` alone (README's BenchMARL block)
+    echo "+ pip install -e ."
+    flock . "${PIP[@]}" -e .  # (locked: see below)
     echo "benchmarl CI set-up: $(( $(date +%s) - start )) s"
 fi
 [ "$PHASE" = setup ] && exit 0
