@@ -48,7 +48,8 @@ def disturbance_rms(scenario, seeds) -> float:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--scenario", default="paper_disturbed")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--policies", nargs="*", default=["reference", "observer"])

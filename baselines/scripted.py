@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 import formation_env
+from formation_env import extras
 from formation_env.analysis import metrics, plotting
 from formation_env.analysis.metrics import Trajectory
 from formation_env.core import zones
@@ -107,8 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="paper",
                    help="built-in scenario name or path to a TOML/YAML file (default: paper)")
     p.add_argument("--seed", type=_non_negative_int, default=0, help="reset seed (default: 0)")
-    p.add_argument("--out", type=Path, default=Path("out/paper"),
-                   help="output directory (default: out/paper)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output directory (default: out/<scenario>, e.g. out/paper)")
     p.add_argument("--leader-rule", choices=zones.LEADER_RULES,
                    help="override the scenario's leader choice on a switch")
     p.add_argument("--slot-assignment", choices=zones.SLOT_RULES,
@@ -270,11 +271,22 @@ def _prepare_out(out: Path):
         raise UsageError(f"--out: cannot create directory {str(out)!r}: {exc.strerror}") from None
 
 
+def default_out(scenario) -> Path:
+    """``out/<scenario's stem>``: each scenario its own directory, so that no run overwrites
+    another scenario's figures (a file ``my/six.toml`` writes to ``out/six``)."""
+    return Path("out") / Path(str(scenario)).stem
+
+
 def run(args) -> int:
+    missing = [m for m in ("matplotlib", "tqdm") if not extras.available(m)]
+    if missing:
+        raise UsageError(extras.message(missing[0], "python -m baselines.scripted"))
     try:
         env = make_env(args, render_mode="rgb_array" if args.video else None)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if args.out is None:
+        args.out = default_out(args.scenario)
     _prepare_out(args.out)
     scenario = env.unwrapped.scenario
     frame_every = None

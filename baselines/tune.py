@@ -171,7 +171,8 @@ def write_tuned(scenario_name, results, command, path=None):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--scenario", default="paper_disturbed")
     p.add_argument("--policies", nargs="*", default=list(policies.CLASSICAL))
     p.add_argument("--trials", type=int, default=150)

@@ -1,8 +1,8 @@
 """Throughput of formation-env, side by side with MPE2 and VMAS measured in the same run.
 
-Run ``python -m benchmarks.bench`` (about two minutes) to print the figures and write
-``docs/performance.md``; ``--quick`` is a few-second smoke run for CI (it writes the page only
-with ``--out``).  ``--json PATH`` also dumps the raw figures.
+Run ``python -m benchmarks.bench`` (about two minutes) to print the figures; ``--write-docs``
+also rewrites ``docs/performance.md`` (``--out PATH`` writes the page elsewhere);
+``--quick`` is a few-second smoke run for CI.  ``--json PATH`` also dumps the raw figures.
 
 What is measured (every figure is the median of ``--repeats`` timed runs of ``--seconds`` each,
 after a warm-up; random actions are pre-sampled in blocks, as in ``benchmarks/peers.py``):
@@ -51,7 +51,7 @@ from formation_env.core import formation, simulation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "performance.md"
-COMMAND = "python -m benchmarks.bench"
+COMMAND = "python -m benchmarks.bench --write-docs"
 BATCH_SIZES = (1, 64, 1024, 8192)
 ROBOT_COUNTS = (3, 10, 30, 100)
 SCALING_ENVS = 64
@@ -547,21 +547,25 @@ step; the package imports and runs without numba (tested in a subprocess).
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--quick", action="store_true", help="few-second smoke run (CI)")
     p.add_argument("--seconds", type=float, default=None, help="length of one timed run")
     p.add_argument("--repeats", type=int, default=None, help="timed runs per figure (median)")
     p.add_argument("--peers", action=argparse.BooleanOptionalAction, default=None,
                    help="measure MPE2 and VMAS (default: yes, except with --quick)")
     p.add_argument("--out", type=Path, default=None,
-                   help=f"write the report here (default: {DOC.relative_to(ROOT)}, "
-                        "none with --quick)")
+                   help="write the report to this file (default: print it only)")
+    p.add_argument("--write-docs", action="store_true",
+                   help=f"rewrite {DOC.relative_to(ROOT)} in the checkout with the report")
     p.add_argument("--json", type=Path, default=None, help="also dump the raw figures here")
     args = p.parse_args(argv)
     res = run(quick=args.quick, seconds=args.seconds, repeats=args.repeats, peers=args.peers)
     text = report(res)
     print(text)
-    out = args.out if args.out is not None else (None if args.quick else DOC)
+    if args.write_docs and args.out is not None:
+        p.error("--write-docs and --out: give one")
+    out = DOC if args.write_docs else args.out
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)

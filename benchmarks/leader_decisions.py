@@ -108,7 +108,8 @@ def scenario_of(name, reform=None):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--scenario", default="six_robots")
     p.add_argument("--batch", type=int, nargs="+", default=[1, 64])
     p.add_argument("--seconds", type=float, default=4.0)

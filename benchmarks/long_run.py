@@ -73,7 +73,8 @@ def rendered_run(steps: int, scenario: str = "paper", seed: int = 0):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--env-steps", type=int, default=1_000_000)
     parser.add_argument("--num-envs", type=int, default=1000)
     parser.add_argument("--render-steps", type=int, default=3000)

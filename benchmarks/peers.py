@@ -234,7 +234,8 @@ def vmas_env_steps_per_s(num_envs: int = 1, seconds: float = 2.0, seed: int = 0)
 if __name__ == "__main__":
     import argparse
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--seconds", type=float, default=2.0)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()

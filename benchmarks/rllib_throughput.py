@@ -84,7 +84,8 @@ def measure(args: T.Args, steps: int, rounds: int) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--runners", default="1,2", help="env-runner counts to measure")
     p.add_argument("--envs-per-runner", type=int, default=1)
     p.add_argument("--cpus-per-runner", type=float, default=0.0,

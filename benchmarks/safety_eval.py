@@ -403,7 +403,8 @@ def write_table(results, path: Path):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed0", type=int, default=30000)
     parser.add_argument("--only", default=None, help="cases whose name contains this")

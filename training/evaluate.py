@@ -54,6 +54,7 @@ from baselines.rollout import episode_figures, rollout  # noqa: E402
 from formation_env import policies  # noqa: E402
 from formation_env.analysis import stats  # noqa: E402
 from formation_env.envs.leader_choice import RULES  # noqa: E402
+from formation_env.scenario.generate import FAMILIES  # noqa: E402
 from formation_env.wrappers.residual import ResidualCore, ResidualParallelEnv  # noqa: E402
 from training import checkpoints  # noqa: E402
 
@@ -394,7 +395,8 @@ def _evaluate_job(job):
 
 
 def build_parser():
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("policy", help="model directory or baseline name")
     p.add_argument("--compare", nargs="*", default=[], help="more policies for the same table")
     p.add_argument("--scenario", default=None,
@@ -413,7 +415,12 @@ def build_parser():
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     policies = [args.policy, *args.compare]
-    kinds = [kind_of(p) for p in policies]
+    try:  # a missing model directory or a bad scenario: one error line, not a traceback
+        kinds = [kind_of(p) for p in policies]
+        if args.scenario is not None and args.scenario not in FAMILIES:
+            formation_env.load_scenario(args.scenario)
+    except ValueError as exc:
+        raise SystemExit(f"error: {' '.join(str(exc).split())}") from None
     leader = any(k in ("rule", "leader") for k in kinds)
     if leader and not all(k in ("rule", "leader") for k in kinds):
         raise SystemExit("error: cannot mix leader-choice and controller policies in one table")

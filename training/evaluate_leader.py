@@ -102,7 +102,8 @@ def paired(learned, rule, rng):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("models", nargs="*", help="model directories (model.zip inside)")
     p.add_argument("--missions", type=int, default=200)
     p.add_argument("--first-seed", type=int, default=1_000_000)

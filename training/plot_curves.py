@@ -62,7 +62,8 @@ def plot(tb_dir, title, xlabel, out_png, reference=None):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--residual", default="runs/residual/tb")
     p.add_argument("--leader", default="runs/leader/tb")
     p.add_argument("--out", default="docs/figures")

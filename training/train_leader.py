@@ -21,7 +21,6 @@ quick comparison with the fixed rules, the paired study on held-out missions is
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -63,14 +62,9 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(f.default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            p.add_argument(flag, type=type(f.default), default=f.default)
-    return Args(**vars(p.parse_args(argv)))
+    from training import cli
+
+    return cli.parse(Args, __doc__.split("\n\n")[0], argv)
 
 
 def make_vec_env(scenario, num_envs, seed, max_cycles):

@@ -27,7 +27,6 @@ against ReferencePolicy on ``--eval-episodes`` held-out seeds.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -96,14 +95,9 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type == "bool" or isinstance(f.default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            p.add_argument(flag, type=type(f.default), default=f.default)
-    return Args(**vars(p.parse_args(argv)))
+    from training import cli
+
+    return cli.parse(Args, __doc__.split("\n\n")[0], argv)
 
 
 def _training_reward_wrapper():

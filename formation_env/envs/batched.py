@@ -237,7 +237,9 @@ class BatchedFormationEnv:
 
 def _vec_env_class():
     """Build the SB3 class on first use: stable-baselines3 is optional (the ``train`` extra)."""
-    from stable_baselines3.common.vec_env import VecEnv
+    from formation_env import extras
+
+    VecEnv = extras.require("stable_baselines3.common.vec_env", "make_sb3_vec_env").VecEnv
 
     class FormationVecEnv(VecEnv):
         """SB3 ``VecEnv`` with one slot per (environment, robot) (see the module docstring)."""

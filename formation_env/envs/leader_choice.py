@@ -550,7 +550,9 @@ def _sb3_class():
     global _SB3_CLASS
     if _SB3_CLASS is not None:
         return _SB3_CLASS
-    from stable_baselines3.common.vec_env import VecEnv
+    from formation_env import extras
+
+    VecEnv = extras.require("stable_baselines3.common.vec_env", "LeaderSelectVecEnv.sb3()").VecEnv
 
     class LeaderSelectSB3VecEnv(VecEnv):
         """:class:`LeaderSelectVecEnv` as an SB3 ``VecEnv``: ``step_wait`` gives
