@@ -13,6 +13,7 @@ any other key is ignored with a ``UserWarning`` naming it (PettingZoo's own API 
 
 from __future__ import annotations
 
+import difflib
 import warnings
 from collections.abc import Mapping
 
@@ -74,11 +75,15 @@ def agent_actions(actions, agents: list[str]) -> np.ndarray:
         raise ValueError(f"actions: expected a dict {{agent: array of 2}}, "
                          f"got {type(actions).__name__}")
     missing = [a for a in agents if a not in actions]
+    unknown = [a for a in actions if a not in agents]
+    if missing and unknown:  # e.g. robots' display names ("red") for the agent names
+        raise ValueError(f"actions: unknown agent {unknown[0]!r} and missing agent "
+                         f"{missing[0]!r}; the agents are {agents} (the scenario's robot "
+                         f"names are display names)")
     if missing:
         raise ValueError(f"actions: missing agent {missing[0]!r} (every agent in {agents} "
                          f"needs an action)")
-    if len(actions) != len(agents):
-        unknown = [a for a in actions if a not in agents]
+    if unknown:
         raise ValueError(f"actions: unknown agent {unknown[0]!r}; agents are {agents}")
     try:
         arr = np.asarray([actions[a] for a in agents])
@@ -174,6 +179,11 @@ def reset_options(options, supported: tuple[str, ...], stacklevel: int = 3) -> d
         raise ValueError(f"options: {unsupported[0]!r} is not supported by this env "
                          f"(supported: {list(supported)})")
     unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
+    for key in unknown:  # a near-miss of a known key is a typo: resetting anyway would hide it
+        close = difflib.get_close_matches(key, RESET_OPTIONS, n=1, cutoff=0.75)
+        if close:
+            raise ValueError(f"options: unknown key {key!r}; did you mean {close[0]!r}? "
+                             f"(known: {list(supported)})")
     if unknown:
         warnings.warn(f"reset options {unknown} are not used (known: {list(supported)})",
                       stacklevel=stacklevel)

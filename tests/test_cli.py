@@ -83,3 +83,45 @@ def test_scripted_without_plot_names_the_extra():
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "python -m baselines.scripted needs matplotlib" in out.stderr
     assert "formation-env[plot]" in out.stderr
+
+
+# --- smaller rough edges (issue 29, item 9) -----------------------------------------------------
+
+
+def test_reset_option_typo_is_refused_with_the_key_it_meant():
+    import formation_env
+
+    env = formation_env.parallel_env("paper")
+    with pytest.raises(ValueError, match=r"unknown key 'pose'; did you mean 'poses'\?"):
+        env.reset(seed=0, options={"pose": [[0, 0, 0]] * 3})
+    with pytest.raises(ValueError, match="did you mean 'robot_order'"):
+        env.reset(seed=0, options={"robot_orders": [0, 1, 2]})
+    with pytest.warns(UserWarning, match="not used"):  # parallel_api_test's key: tolerated
+        env.reset(seed=0, options={"options": 1})
+
+
+def test_display_names_as_agents_are_explained():
+    import numpy as np
+
+    import formation_env
+
+    env = formation_env.parallel_env("paper")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="unknown agent 'red' and missing agent 'robot_0'.*"
+                                         "display names"):
+        env.step({n: np.zeros(2) for n in ("red", "green", "pink")})
+
+
+def test_scenario_errors_name_the_full_path_and_the_working_directory(tmp_path, monkeypatch):
+    import formation_env
+
+    bad = tmp_path / "sub" / "bad.toml"
+    bad.parent.mkdir()
+    bad.write_text('extends = "paper"\ndt = -1\n')
+    with pytest.raises(ValueError, match=f"^{bad.resolve()}: dt: "):
+        formation_env.load_scenario(str(bad))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match=f"relative to the working directory {tmp_path}"):
+        formation_env.load_scenario("missing.toml")
+    with pytest.raises(ValueError, match=r"^paper\.toml|^scenario"):  # built-ins keep their name
+        formation_env.load_scenario("paper", dt=-1)

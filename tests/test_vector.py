@@ -51,7 +51,7 @@ def compare_with_parallel_envs(scenario, num_envs, steps, seed, action_scale=1.1
             assert np.array_equal(infos["pose"][b], [inf[a]["pose"] for a in names])
             assert infos["min_separation"][b] == first["min_separation"]
             assert infos["formation_error"][b] == first["formation_error"]
-            assert names[infos["leader"][b]] == first["leader"]
+            assert infos["leader"][b] == first["leader"]  # indices in both (numeric infos)
             if te[names[0]] or tr[names[0]]:
                 ends["terminated" if te[names[0]] else "truncated"] += 1
                 o, _ = e.reset()

@@ -151,7 +151,8 @@ overrides for this episode (later resets without it return to the constructor's 
 must keep the number of robots and the task set, which fix the spaces; and ``"robot_order"``,
 a permutation of the robot indices: robot ``robot_order[k]`` starts in robot ``k``'s start
 slot and start pose (skills and names stay with the robots).  A bad value raises
-``ValueError`` naming the option; unknown option keys are ignored with a warning (PettingZoo's
+``ValueError`` naming the option, and so does a near-miss of a known key (``"pose"``: did you
+mean ``"poses"``?); other unknown keys are ignored with a warning (PettingZoo's
 ``parallel_api_test`` passes one).
 
 Infos

@@ -834,8 +834,9 @@ def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
     if path.suffix == "" and (SCENARIO_DIR / f"{name_or_path}.toml").exists():
         path = SCENARIO_DIR / f"{name_or_path}.toml"
     elif not path.exists():
+        where = "" if path.is_absolute() else f" (relative to the working directory {Path.cwd()})"
         raise ValueError(f"scenario: {str(name_or_path)!r} is neither a built-in scenario "
-                         f"{builtin_scenarios()} nor an existing file")
+                         f"{builtin_scenarios()} nor an existing file{where}")
     text = path.read_text()
     try:
         if path.suffix == ".toml":
@@ -865,13 +866,14 @@ def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
         # A file may build on another: its keys apply on top of the base's, as overrides do.
         base = data.pop("extends")
         if not isinstance(base, str) or _depth > 8:
-            raise ValueError(f"{path.name}: extends: expected the name or path of one scenario "
-                             f"(at most 8 levels), got {base!r}")
+            raise ValueError(f"{path.resolve()}: extends: expected the name or path of one "
+                             f"scenario (at most 8 levels), got {base!r}")
         if not Path(base).is_absolute() and (path.parent / base).exists():
             base = str(path.parent / base)
         base_raw, _ = _read(base, _depth + 1)
         data = merge_overrides(base_raw, data)
-    return data, path.name
+    # errors name a built-in file by its name, any other by its full path (which file it was)
+    return data, (path.name if path.parent == SCENARIO_DIR else str(path.resolve()))
 
 
 # --- the schema as documentation ------------------------------------------------------------------
