@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 import formation_env
+from formation_env import extras
 from formation_env.analysis import metrics, plotting
 from formation_env.analysis.metrics import Trajectory
 from formation_env.core import zones
@@ -107,8 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="paper",
                    help="built-in scenario name or path to a TOML/YAML file (default: paper)")
     p.add_argument("--seed", type=_non_negative_int, default=0, help="reset seed (default: 0)")
-    p.add_argument("--out", type=Path, default=Path("out/paper"),
-                   help="output directory (default: out/paper)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output directory (default: out/<scenario>, e.g. out/paper)")
     p.add_argument("--leader-rule", choices=zones.LEADER_RULES,
                    help="override the scenario's leader choice on a switch")
     p.add_argument("--slot-assignment", choices=zones.SLOT_RULES,
@@ -149,14 +150,14 @@ def make_env(args, render_mode=None):
         overrides = merge_overrides(overrides,
                                     {"control": {"slot_assignment": args.slot_assignment}})
     return formation_env.parallel_env(args.scenario, render_mode=render_mode,
-                                      max_cycles=args.max_steps, **overrides)
+                                      max_cycles=args.max_steps, info_mode="full", **overrides)
 
 
 def _sample(env, infos) -> dict:
     """One row of the trajectory from the infos of every agent (and the simulation's reference
     poses, float64, which infos do not carry)."""
     names = env.possible_agents
-    first = infos[names[0]]
+    first = env.unwrapped.info_names(infos[names[0]])
     zone_names = [z.name for z in env.unwrapped.scenario.zones]
     reference_pose, _ = env.unwrapped.sim.references()
     pose = np.array([infos[a]["pose"] for a in names])
@@ -169,8 +170,8 @@ def _sample(env, infos) -> dict:
         active_zone=_zone_index(first["active_zone"], zone_names),
         separation=metrics.pairwise_distances(pose[:, :2]),
         tracking_error=np.array([infos[a]["tracking_error"] for a in names]),
-        formation_error=first["formation_error"],
-        collision=first["collision"],
+        formation_error=infos[names[0]]["formation_error"],
+        collision=infos[names[0]]["collision"],
     )
 
 
@@ -191,6 +192,9 @@ def record_episode(env, policy, seed, progress=True, frame_every=None):
     """
     from tqdm import tqdm
 
+    if env.unwrapped.info_mode != "full":
+        raise ValueError("record_episode: needs the switch events' names, an env made with "
+                         "info_mode='full'")
     names = env.possible_agents
     obs, infos = env.reset(seed=seed)
     rows, torques, events, frames = [_sample(env, infos)], [], [], []
@@ -267,11 +271,22 @@ def _prepare_out(out: Path):
         raise UsageError(f"--out: cannot create directory {str(out)!r}: {exc.strerror}") from None
 
 
+def default_out(scenario) -> Path:
+    """``out/<scenario's stem>``: each scenario its own directory, so that no run overwrites
+    another scenario's figures (a file ``my/six.toml`` writes to ``out/six``)."""
+    return Path("out") / Path(str(scenario)).stem
+
+
 def run(args) -> int:
+    missing = [m for m in ("matplotlib", "tqdm") if not extras.available(m)]
+    if missing:
+        raise UsageError(extras.message(missing[0], "python -m baselines.scripted"))
     try:
         env = make_env(args, render_mode="rgb_array" if args.video else None)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if args.out is None:
+        args.out = default_out(args.scenario)
     _prepare_out(args.out)
     scenario = env.unwrapped.scenario
     frame_every = None

@@ -67,6 +67,7 @@ from baselines.rollout import episode_figures, rollout  # noqa: E402
 from formation_env import policies  # noqa: E402
 from formation_env.analysis import stats, tasks  # noqa: E402
 from formation_env.envs.leader_choice import RULES  # noqa: E402
+from formation_env.scenario.generate import FAMILIES  # noqa: E402
 from formation_env.wrappers.residual import ResidualCore, ResidualParallelEnv  # noqa: E402
 from training import checkpoints  # noqa: E402
 
@@ -447,7 +448,7 @@ def save_plots(policy, scenario, out: Path, seed: int, max_cycles=None):
     from baselines.scripted import record_episode
     from formation_env.analysis import metrics, plotting
 
-    env = formation_env.parallel_env(scenario, max_cycles=max_cycles)
+    env = formation_env.parallel_env(scenario, max_cycles=max_cycles, info_mode="full")
     kind = kind_of(policy)
     pol = make_control_policy(policy, kind, env)
     pol.reset()
@@ -473,7 +474,8 @@ def _evaluate_job(job):
 
 
 def build_parser():
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("policy", help="model directory or baseline name")
     p.add_argument("--compare", nargs="*", default=[], help="more policies for the same table")
     p.add_argument("--scenario", default=None,
@@ -494,7 +496,12 @@ def build_parser():
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     policies = [args.policy, *args.compare]
-    kinds = [kind_of(p) for p in policies]
+    try:  # a missing model directory or a bad scenario: one error line, not a traceback
+        kinds = [kind_of(p) for p in policies]
+        if args.scenario is not None and args.scenario not in FAMILIES:
+            formation_env.load_scenario(args.scenario)
+    except ValueError as exc:
+        raise SystemExit(f"error: {' '.join(str(exc).split())}") from None
     leader = any(k in ("rule", "leader") for k in kinds)
     if leader and not all(k in ("rule", "leader") for k in kinds):
         raise SystemExit("error: cannot mix leader-choice and controller policies in one table")

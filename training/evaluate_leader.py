@@ -160,7 +160,8 @@ def paired(learned, rule, rng):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("models", nargs="*", help="model directories (policy.npz inside)")
     p.add_argument("--missions", type=int, default=200)
     p.add_argument("--first-seed", type=int, default=1_000_000)

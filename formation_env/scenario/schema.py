@@ -990,8 +990,9 @@ def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
             and "/" not in str(name_or_path) and builtin.is_file()):
         path = builtin
     elif _regular_file(name_or_path, path) is None:
+        where = "" if path.is_absolute() else f" (relative to the working directory {Path.cwd()})"
         raise ValueError(f"scenario: {short(str(name_or_path))} is neither a built-in scenario "
-                         f"{builtin_scenarios()} nor an existing file")
+                         f"{builtin_scenarios()} nor an existing file{where}")
     if path.suffix not in (".toml", ".yaml", ".yml"):  # before reading anything
         raise ValueError(f"{path}: expected a .toml, .yaml or .yml file")
     text = _read_text(path)
@@ -1032,7 +1033,8 @@ def _read(name_or_path, _depth: int = 0) -> tuple[dict, str]:
         except ValueError as exc:
             raise ValueError(f"{path}: extends: {exc}") from exc
         data = merge_overrides(base_raw, data)
-    return data, path.name
+    # errors name a built-in file by its name, any other by its full path (which file it was)
+    return data, (path.name if path.parent == SCENARIO_DIR else str(path.resolve()))
 
 
 # --- the schema as documentation ------------------------------------------------------------------
