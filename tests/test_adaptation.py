@@ -152,26 +152,31 @@ def test_shipped_model_loads_acts_and_is_deterministic(sc):
 
 
 def test_shipped_model_estimates_the_lumped_torque_better_than_the_observer(sc):
-    """On a training-seed episode the module's estimate of friction - disturbance at the
-    current step is closer to the true one (env.privileged()) than the observer's newest raw
-    estimate, and its payload estimate is closer than the nominal model's 0."""
+    """On training-seed episodes, over the settled steps (``reward.steady_after`` s after the
+    start and every switch: where the score counts), the module's estimate of friction -
+    disturbance at the current step is closer to the true one (env.privileged()) than the
+    observer's newest raw estimate, and its payload estimate closer than the nominal 0."""
     pol = load_adaptive_policy(MODEL, sc)
     env = BatchedFormationEnv(sc, 4)
     obs, _ = env.reset(seed=123)
     pol.reset(4)
+    since, zone = np.zeros(4), None
     err_module, err_raw, err_p, err_p0 = [], [], [], []
-    for t in range(400):
+    for _ in range(env.max_cycles):
         info = env.privileged()
         a = pol.act(obs)
-        if t >= 20:
-            true = info["friction_torque"] - info["disturbance_torque"]
-            est, raw = pol.last_estimate, pol.history.window[..., -1, 0:2]
-            err_module.append(est[..., 1:] - true)
-            err_raw.append(raw - true)
-            err_p.append(est[..., 0] - info["payload"])
-            err_p0.append(info["payload"])
-        obs, *_ = env.step(a)
-    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+        settled = since >= sc.reward.steady_after
+        true = info["friction_torque"] - info["disturbance_torque"]
+        err_module.append((pol.last_estimate[..., 1:] - true)[settled])
+        err_raw.append((pol.history.window[..., -1, 0:2] - true)[settled])
+        err_p.append((pol.last_estimate[..., 0] - info["payload"])[settled])
+        err_p0.append(info["payload"][settled])
+        obs, _, _, _, step = env.step(a)
+        z = np.asarray(step["active_zone"])
+        since = np.where(z != zone, 0.0, since + sc.dt) if zone is not None else since + sc.dt
+        zone = z
+    rms = lambda e: float(np.sqrt(np.mean(np.square(np.concatenate(e)))))  # noqa: E731
+    assert sum(len(e) for e in err_p) > 200  # robot-steps in the settled window
     assert rms(err_module) < 0.5 * rms(err_raw)
     assert rms(err_p) < 0.5 * rms(err_p0)
 

@@ -69,3 +69,28 @@ def row(runs: list[dict], strongest: dict, oracle: dict, key: str = SCORE) -> di
                 gap_closed=tasks.gap_closed(point, stats.iqm(base), stats.iqm(top)),
                 p=float(test["p_value"]),
                 collided=float(np.mean([np.sum(r["collided"]) for r in runs])))
+
+
+def main(argv=None):
+    """``python training/learning_eval.py <adaptation model dir>...``: (re)write each one's
+    ``eval.json`` (the figures of :func:`figures` on the held-out episodes)."""
+    import argparse
+    import json
+
+    from formation_env.analysis import stats
+    from formation_env.learned import load_adaptive_policy
+
+    p = argparse.ArgumentParser(description=main.__doc__.split(":")[0])
+    p.add_argument("models", nargs="+", help="adaptation model directories")
+    p.add_argument("--episodes", type=int, default=len(HELD_OUT), help="held-out episodes")
+    args = p.parse_args(argv)
+    seeds = range(HELD_OUT.start, HELD_OUT.start + args.episodes)
+    for d in args.models:
+        f = figures(load_adaptive_policy(d), SCENARIO, seeds)
+        out = {k: np.asarray(v, float).tolist() for k, v in f.items()}
+        Path(d, "eval.json").write_text(json.dumps(out) + "\n")
+        print(f"{d}: held-out IQM {SCORE} {stats.iqm(f[SCORE]) * 1e3:.3f} mm", flush=True)
+
+
+if __name__ == "__main__":
+    main()
