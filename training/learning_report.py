@@ -182,6 +182,114 @@ def ood(adaptation_dirs, out: Path, episodes: int) -> str:
     return table
 
 
+class _Partial:
+    """The oracle with one privileged piece replaced (the headroom's decomposition): ``what``
+    is ``payload`` (nominal plant), ``friction`` (no friction feed-forward), ``disturbance``
+    (none fed forward), ``lagged`` (the disturbance torque of the step before).  Diagnostic
+    only: it reads env.privileged()."""
+
+    def __init__(self, scenario, what):
+        from formation_env.policies.oracle import OraclePolicy
+
+        self.oracle, self.what, self.previous = OraclePolicy(scenario), what, None
+        self.nominal = self.oracle.scenario.model.plant()
+
+    def bind(self, env):
+        self.oracle.bind(env)
+        self.env = env
+
+    def reset(self, num_envs=None):
+        self.previous = None
+
+    def reset_envs(self, ids):
+        if self.previous is not None:  # a new episode: its own disturbance from now on
+            self.previous[np.asarray(ids)] = np.nan
+
+    def act(self, obs):
+        info = dict(self.env.privileged())
+        if self.what == "payload":
+            info["mbar_v"] = np.full_like(info["mbar_v"], self.nominal.mbar_v)
+            info["mbar_w"] = np.full_like(info["mbar_w"], self.nominal.mbar_w)
+        elif self.what == "friction":
+            info["friction_torque"] = np.zeros_like(info["friction_torque"])
+        elif self.what == "disturbance":
+            info["disturbance_torque"] = np.zeros_like(info["disturbance_torque"])
+        elif self.what == "lagged":
+            now = info["disturbance_torque"]
+            old = now if self.previous is None else np.where(np.isnan(self.previous), now,
+                                                             self.previous)
+            self.previous, info["disturbance_torque"] = now.copy(), old
+        torque = self.oracle.torques(obs, info)
+        limit = self.oracle.scenario.model.torque_limit
+        return np.clip(torque / limit, -1.0, 1.0).astype(np.float32)
+
+
+class _StudentWithTruth:
+    """The adaptation student with its payload (``payload``) or its lumped torque (``lumped``)
+    estimate replaced by the true one: where the student's remaining gap is."""
+
+    def __init__(self, policy, what):
+        self.policy, self.what = policy, what
+        self.estimate = policy.estimate
+        policy.estimate = self._estimate
+
+    def bind(self, env):
+        self.env = env
+
+    def reset(self, num_envs=None):
+        self.policy.reset(num_envs)
+
+    def reset_envs(self, ids):
+        self.policy.reset_envs(ids)
+
+    def _estimate(self, window):
+        est = self.estimate(window)
+        info = self.env.privileged()
+        if self.what == "payload":
+            est[..., 0] = info["payload"]
+        else:
+            est[..., 1:] = info["friction_torque"] - info["disturbance_torque"]
+        return est
+
+    def act(self, obs):
+        return self.policy.act(obs)
+
+
+def headroom(model, out: Path) -> str:
+    """The score of the oracle with one piece missing, and of the student with one estimate
+    made exact (module docstring of :class:`_Partial`)."""
+    from formation_env.analysis import stats
+    from formation_env.learned import load_adaptive_policy
+    from formation_env.scenario import load_scenario
+    from training import learning_eval
+
+    sc = load_scenario(learning_eval.SCENARIO)
+    cases = {"oracle": classical_policy("oracle", sc)}
+    for what, label in (("payload", "oracle, nominal payload"),
+                        ("friction", "oracle, no friction feed-forward"),
+                        ("disturbance", "oracle, no disturbance feed-forward"),
+                        ("lagged", "oracle, disturbance torque one step old")):
+        cases[label] = _Partial(sc, what)
+    cases[STRONGEST + " (no payload, lumped torque one step old)"] = observer_on_reference(sc)
+    cases["adaptation student"] = load_adaptive_policy(model, sc)
+    cases["student, true payload"] = _StudentWithTruth(load_adaptive_policy(model, sc),
+                                                       "payload")
+    cases["student, true lumped torque"] = _StudentWithTruth(load_adaptive_policy(model, sc),
+                                                             "lumped")
+    lines = ["| controller | score IQM (mm) | settled formation RMS IQM (mm) |", "|---|---|---|"]
+    for label, policy in cases.items():
+        f = learning_eval.figures(policy, sc)
+        lines.append(f"| {label} | {fmt(stats.iqm(f[KEY]))} | "
+                     f"{fmt(stats.iqm(f['settled_formation_rms']))} |")
+        print(lines[-1], flush=True)
+    table = "\n".join(lines)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "headroom.md").write_text(
+        f"paper_disturbed, 100 held-out episodes; python training/learning_report.py "
+        f"--headroom --no-in-distribution (student: {model})\n\n" + table + "\n")
+    return table
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", default="runs", help="directory of the training runs")
@@ -192,8 +300,15 @@ def main(argv=None):
     p.add_argument("--adaptation", nargs="*", default=None,
                    help="adaptation model directories for --ood (default: runs/adaptation/*)")
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per OOD cell")
+    p.add_argument("--headroom", action="store_true",
+                   help="the headroom's decomposition (oracle minus one piece; student plus "
+                        "one true estimate)")
+    p.add_argument("--model", default="training/models/adaptation",
+                   help="the adaptation model of --headroom")
     args = p.parse_args(argv)
     out = Path(args.out)
+    if args.headroom:
+        headroom(args.model, out)
     if not args.no_in_distribution:
         print(in_distribution(Path(args.runs), out), flush=True)
     if args.ood:
