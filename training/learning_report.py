@@ -137,7 +137,10 @@ def in_distribution(runs_dir: Path, out: Path) -> str:
     return table
 
 
-def ood(adaptation_dirs, out: Path, episodes: int) -> str:
+OOD_CLASSICAL = ("tuned-reference", "tuned-integral", "tuned-observer", STRONGEST)
+
+
+def ood(adaptation_dirs, out: Path, episodes: int, conditions=None) -> str:
     from benchmarks.ood import CONDITIONS
     from formation_env.analysis import stats, tasks
     from formation_env.learned import load_adaptive_policy
@@ -145,14 +148,14 @@ def ood(adaptation_dirs, out: Path, episodes: int) -> str:
     from training import learning_eval
 
     seeds = range(learning_eval.HELD_OUT.start, learning_eval.HELD_OUT.start + episodes)
-    names = CLASSICAL + (STRONGEST, "oracle")
+    names = OOD_CLASSICAL + ("oracle",)
     head = ("| condition | strongest classical | its IQM (max) [c] | oracle IQM | adaptation "
             "IQM (max) [c], runs pooled | per-run IQM | median difference vs strongest (mm) "
             "| p |")
     lines = [head, "|" + "---|" * 8]
     record = {}
-    for label, overrides in CONDITIONS.items():
-        sc = load_scenario(learning_eval.SCENARIO, **overrides)
+    for label in conditions or list(CONDITIONS):
+        sc = load_scenario(learning_eval.SCENARIO, **CONDITIONS[label])
         figs = {n: learning_eval.figures(classical_policy(n, sc), sc, seeds) for n in names}
         runs = [learning_eval.figures(load_adaptive_policy(d, sc), sc, seeds)
                 for d in adaptation_dirs]
@@ -172,14 +175,15 @@ def ood(adaptation_dirs, out: Path, episodes: int) -> str:
                          "adaptation": [stats.iqm(v) for v in values],
                          "strongest": best, "test": test}
         print(lines[-1], flush=True)
-    table = "\n".join(lines)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "ood.md").write_text(
-        f"paper_disturbed out of distribution (benchmarks.ood.CONDITIONS), {episodes} held-out "
-        f"episodes per cell; python training/learning_report.py --ood\n\n"
-        f"Score [mm]: IQM (max) [episodes with a collision]\n\n" + table + "\n")
-    (out / "ood.json").write_text(json.dumps(record, indent=1, default=float) + "\n")
-    return table
+        table = "\n".join(lines)  # written after every condition: a long run keeps its rows
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "ood.md").write_text(
+            f"paper_disturbed out of distribution (benchmarks.ood.CONDITIONS), {episodes} "
+            f"held-out episodes per cell; python training/learning_report.py --ood "
+            f"--no-in-distribution --episodes {episodes}\n\n"
+            f"Score [mm]: IQM (max) [episodes with a collision]\n\n" + table + "\n")
+        (out / "ood.json").write_text(json.dumps(record, indent=1, default=float) + "\n")
+    return "\n".join(lines)
 
 
 class _Partial:
@@ -300,6 +304,8 @@ def main(argv=None):
     p.add_argument("--adaptation", nargs="*", default=None,
                    help="adaptation model directories for --ood (default: runs/adaptation/*)")
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per OOD cell")
+    p.add_argument("--conditions", nargs="*", default=None,
+                   help="a subset of benchmarks.ood.CONDITIONS' labels, in this order")
     p.add_argument("--headroom", action="store_true",
                    help="the headroom's decomposition (oracle minus one piece; student plus "
                         "one true estimate)")
@@ -315,7 +321,7 @@ def main(argv=None):
         dirs = args.adaptation or sorted(str(d) for d in Path(args.runs).glob("adaptation/seed*"))
         if not dirs:
             raise SystemExit("error: --ood: no adaptation model (runs/adaptation/seed*)")
-        ood(dirs, out, args.episodes)
+        ood(dirs, out, args.episodes, args.conditions)
 
 
 if __name__ == "__main__":
