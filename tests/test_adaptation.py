@@ -216,3 +216,12 @@ def test_privileged_features_width_matches_the_asymmetric_critic():
     assert torch.equal(a_x, a_y)  # the actor never sees the privileged columns
     assert torch.all(a_x == 0)  # zero-initialised action layer: the residual starts at 0
     assert not torch.allclose(v_x, v_y)  # the critic does
+
+
+def test_loader_gains_replace_the_configs(sc):
+    soft = {k: v for k, v in tuned_parameters(sc)["observer"].items()
+            if k in ("k", "K", "repulsion_gain")}
+    stiff, other = load_adaptive_policy(MODEL, sc), load_adaptive_policy(MODEL, sc, soft)
+    assert stiff.gains == json.loads((MODEL / "config.json").read_text())["gains"]
+    assert other.gains == soft
+    np.testing.assert_allclose(other.scenario.control.gains.K, soft["K"])

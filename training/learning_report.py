@@ -116,6 +116,12 @@ def in_distribution(runs_dir: Path, out: Path) -> str:
         rows[name] = summarise([f], baselines, figs["oracle"])
     for label, runs in load_runs(runs_dir).items():
         rows[label] = summarise(runs, baselines, figs["oracle"])
+    from formation_env.learned import load_adaptive_policy
+
+    soft = [learning_eval.figures(load_adaptive_policy(d, sc, observer_gains(sc)), sc)
+            for d in sorted(runs_dir.glob("adaptation/seed*"))]
+    if soft:
+        rows[SOFT] = summarise(soft, baselines, figs["oracle"])
     head = ("| policy | runs | score IQM [95 % CI] (mm) | per-run IQM | worst 5 % | "
             "gap closed vs tuned-observer | p vs tuned-observer | gap closed vs "
             "observer@reference | p vs observer@reference | settled formation RMS (mm) | "
@@ -137,7 +143,16 @@ def in_distribution(runs_dir: Path, out: Path) -> str:
     return table
 
 
-OOD_CLASSICAL = ("tuned-reference", "tuned-integral", "tuned-observer", STRONGEST)
+OOD_CLASSICAL = ("tuned-integral", "tuned-observer", STRONGEST)
+SOFT = "adaptation module on the tuned-observer gains"
+
+
+def observer_gains(scenario) -> dict:
+    """The tuned-observer table's controller gains (``k``, ``K``, ``repulsion_gain``)."""
+    from formation_env.policies import tuned_parameters
+
+    table = tuned_parameters(scenario)["observer"]
+    return {k: table[k] for k in ("k", "K", "repulsion_gain")}
 
 
 def ood(adaptation_dirs, out: Path, episodes: int, conditions=None) -> str:
@@ -148,32 +163,38 @@ def ood(adaptation_dirs, out: Path, episodes: int, conditions=None) -> str:
     from training import learning_eval
 
     seeds = range(learning_eval.HELD_OUT.start, learning_eval.HELD_OUT.start + episodes)
-    names = OOD_CLASSICAL + ("oracle",)
-    head = ("| condition | strongest classical | its IQM (max) [c] | oracle IQM | adaptation "
-            "IQM (max) [c], runs pooled | per-run IQM | median difference vs strongest (mm) "
-            "| p |")
-    lines = [head, "|" + "---|" * 8]
+    names = OOD_CLASSICAL
+    variants = {"adaptation, reference gains": adaptation_dirs[:1],  # the shipped seed
+                "adaptation, observer gains": adaptation_dirs}
+    head = ("| condition | strongest classical: IQM (max) [c] | "
+            + " | ".join(f"{v} ({len(d)} run{'s' * (len(d) > 1)}): IQM (max) [c]; median "
+                         f"difference, p" for v, d in variants.items()) + " |")
+    lines = [head, "|" + "---|" * (2 + len(variants))]
     record = {}
     for label in conditions or list(CONDITIONS):
         sc = load_scenario(learning_eval.SCENARIO, **CONDITIONS[label])
         figs = {n: learning_eval.figures(classical_policy(n, sc), sc, seeds) for n in names}
-        runs = [learning_eval.figures(load_adaptive_policy(d, sc), sc, seeds)
-                for d in adaptation_dirs]
         iqm = {n: stats.iqm(f[KEY]) for n, f in figs.items()}
-        best = min((n for n in names if n != "oracle"), key=iqm.get)
-        values = np.stack([r[KEY] for r in runs])
-        test = stats.paired_test(values.mean(0), figs[best][KEY])
+        best = min(names, key=iqm.get)
         coll = lambda f: int(np.sum(f["collided"]))  # noqa: E731
-        lines.append(
-            f"| {label} | {best} | {fmt(iqm[best])} ({fmt(np.nanmax(figs[best][KEY]))}) "
-            f"[{coll(figs[best])}] | {fmt(iqm['oracle'])} | {fmt(stats.iqm(values.ravel()))} "
-            f"({fmt(np.nanmax(values))}) [{sum(coll(r) for r in runs)}] | "
-            f"{fmt(min(stats.iqm(v) for v in values))}-{fmt(max(stats.iqm(v) for v in values))}"
-            f" | {fmt(test['median_difference'], 1e3, 4)} | {test['p_value']:.2g} |")
-        record[label] = {**{n: {"iqm": iqm[n], "worst5": tasks.worst_mean(f[KEY]),
-                                "collided": coll(f)} for n, f in figs.items()},
-                         "adaptation": [stats.iqm(v) for v in values],
-                         "strongest": best, "test": test}
+        cells = [label, f"{best} {fmt(iqm[best])} ({fmt(np.nanmax(figs[best][KEY]))}) "
+                        f"[{coll(figs[best])}]"]
+        record[label] = {n: {"iqm": iqm[n], "worst5": tasks.worst_mean(f[KEY]),
+                             "collided": coll(f)} for n, f in figs.items()}
+        record[label]["strongest"] = best
+        for v, dirs in variants.items():
+            gains = observer_gains(sc) if "observer" in v else None
+            runs = [learning_eval.figures(load_adaptive_policy(d, sc, gains), sc, seeds)
+                    for d in dirs]
+            values = np.stack([r[KEY] for r in runs])
+            test = stats.paired_test(values.mean(0), figs[best][KEY])
+            cells.append(f"{fmt(stats.iqm(values.ravel()))} ({fmt(np.nanmax(values))}) "
+                         f"[{sum(coll(r) for r in runs)}]; "
+                         f"{fmt(test['median_difference'], 1e3, 3)}, {test['p_value']:.2g}")
+            record[label][v] = {"iqm": stats.iqm(values.ravel()),
+                                "runs": [stats.iqm(r) for r in values],
+                                "collided": sum(coll(r) for r in runs), "test": test}
+        lines.append("| " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
         table = "\n".join(lines)  # written after every condition: a long run keeps its rows
         out.mkdir(parents=True, exist_ok=True)
@@ -181,7 +202,9 @@ def ood(adaptation_dirs, out: Path, episodes: int, conditions=None) -> str:
             f"paper_disturbed out of distribution (benchmarks.ood.CONDITIONS), {episodes} "
             f"held-out episodes per cell; python training/learning_report.py --ood "
             f"--no-in-distribution --episodes {episodes}\n\n"
-            f"Score [mm]: IQM (max) [episodes with a collision]\n\n" + table + "\n")
+            f"Score [mm]: IQM (max) [episodes with a collision]; median difference [mm] "
+            f"and paired Wilcoxon p against the strongest classical baseline\n\n"
+            + table + "\n")
         (out / "ood.json").write_text(json.dumps(record, indent=1, default=float) + "\n")
     return "\n".join(lines)
 

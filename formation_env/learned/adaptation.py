@@ -223,10 +223,13 @@ class AdaptivePolicy:
         return self.act(observations)
 
 
-def load_adaptive_policy(directory, env=None) -> AdaptivePolicy:
+def load_adaptive_policy(directory, env=None, gains: Mapping | None = None) -> AdaptivePolicy:
     """The :class:`AdaptivePolicy` of a model directory (``config.json`` + ``weights.npz``,
     written by ``training/train_adaptation.py``); ``env`` (or a scenario) defaults to the
-    config's scenario.  Reads arrays only (``allow_pickle=False``)."""
+    config's scenario; ``gains`` (``k``, ``K``, ``repulsion_gain``) replace the config's (the
+    tuned reference gains the module was trained under), e.g. the softer tuned-observer gains,
+    which stay stable where those saturate (docs/learning.md).  Reads arrays only
+    (``allow_pickle=False``)."""
     directory = Path(directory)
     cfg_path, w_path = directory / "config.json", directory / "weights.npz"
     for p in (cfg_path, w_path):
@@ -245,4 +248,5 @@ def load_adaptive_policy(directory, env=None) -> AdaptivePolicy:
     with np.load(w_path, allow_pickle=False) as data:
         weights = {k: data[k] for k in data.files}
     module = AdaptationModule(weights, int(cfg["length"]))
-    return AdaptivePolicy(env if env is not None else cfg["scenario"], module, cfg["gains"])
+    return AdaptivePolicy(env if env is not None else cfg["scenario"], module,
+                          cfg["gains"] if gains is None else gains)
