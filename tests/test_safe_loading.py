@@ -54,7 +54,9 @@ def _evaluate(model_dir, tmp_path):
 def test_shipped_models_are_data_only():
     """Weights in an .npz of plain arrays, everything else JSON: no file needs unpickling."""
     files = sorted(str(p.relative_to(MODELS)) for p in MODELS.rglob("*") if p.is_file())
-    assert files == ["leader/config.json", "leader/policy.npz", "leader_seed2/config.json",
+    assert files == ["adaptation/config.json", "adaptation/weights.npz", "leader/config.json",
+                     "leader/policy.npz", "leader_lookahead/config.json",
+                     "leader_lookahead/policy.npz", "leader_seed2/config.json",
                      "leader_seed2/policy.npz", "residual/config.json", "residual/policy.npz",
                      "residual/vecnormalize.npz"]
     for npz in MODELS.rglob("*.npz"):
