@@ -212,7 +212,7 @@ def test_parallel_env_refuses_bad_actions_unchanged_and_clips_the_rest(data, see
         actions = {a: v for a, v in values.items() if a not in gone}
         if data.draw(st.booleans()):
             actions[data.draw(EXTRA_KEYS)] = np.zeros(2)
-        expected = rf"actions: missing agent '{min(gone)}'"
+        expected = rf"actions: (unknown agent .* and )?missing agent '{min(gone)}'"
     elif corruption == "extra":
         actions = dict(values)
         actions[data.draw(EXTRA_KEYS)] = data.draw(st.one_of(GOOD, BAD.map(lambda t: t[0])))
