@@ -114,7 +114,7 @@ def _make_drive(formulas):
         """The loop of :func:`drive` (its arguments packed in tuples)."""
         assert formulas  # the sources' digest: in the closure, so in numba's cache key
         (state, memo, obs, time, steps, current_zone, active_zone, leader, mbar_v, mbar_w, coriolis,
-         viscous, coulomb, disturbance, frame_table, offset_target) = sim_arrays
+         viscous, coulomb, disturbance, frame_table, offset_target, switch_time) = sim_arrays
         (num_robots, num_tasks, k1, k2, k3, K1, K2, gain, reach_c, nominal_mbar_v, nominal_mbar_w,
          nominal_coriolis, wheel_radius, half_axle, d_c, torque_limit) = controller
         (d, zone_flags, task_led_table, high, body_gap, reach, path_end, terminate_on_collision) = (
@@ -183,7 +183,7 @@ def _make_drive(formulas):
                     robot_collision[b, i] = False
                 kernels._evaluate_envs(
                     b, b + 1, (state, memo_flat, frame_table, steps, offsets, rate1, rate2, rate3,
-                               leader, active_zone, time, action),
+                               leader, active_zone, time, switch_time, action),
                     (has_rates, d, zone_flags, task_led_table, low, high, body_gap, reach, path_end,
                      terminate_on_collision), kernels._weights(weights), evaluate_outputs)
                 # the segment's statistics (LeaderSelectVecEnv._drive's Python loop)
@@ -271,7 +271,8 @@ def drive(venv, driving, resume, stats, status, entry_zone):
     frames, _ = sim._frame_table()
     sim_arrays = (sim.state, sim._heading, venv._sim_obs, sim.time, sim.steps, sim.current_zone,
                   sim.active_zone, sim.leader, plant.mbar_v, plant.mbar_w, plant.coriolis,
-                  plant.viscous, plant.coulomb, sim.disturbance, frames, sim.offset_target)
+                  plant.viscous, plant.coulomb, sim.disturbance, frames, sim.offset_target,
+                  sim.switch_time)
     w = venv.w
     wrapper = (w["formation"], w["separation"], w["task"], w["collision"],
                venv.settle_threshold, venv.safe_distance, venv.dt, int(venv.max_cycles))
