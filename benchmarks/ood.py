@@ -13,8 +13,9 @@ strongest classical baseline.  The torque-limit conditions hold the wheel distur
 (``torque_bias_nm``, ``torque_amplitude_nm``: the nominal 2 N m limit's 0-0.08 N m bias and
 0.04-0.08 N m sinusoid), so a lower limit does not shrink it.  Conditions whose friction or
 light robot is too stiff for one RK4 step per ``dt`` run with ``substeps = 2`` (the schema asks
-for it; the step's size moves the figures by < 1 %).  Writes ``table.md`` (the compact table
-of docs/benchmark.md and the long one) and ``results.json`` (per episode) to ``--out``.
+for it; the audit found that dt and substeps move the oracle's figure by < 1 %).  Writes
+``table.md`` (the compact table of docs/benchmark.md and the long one) and ``results.json``
+(per episode, :data:`SAVED`) to ``--out``.
 """
 
 from __future__ import annotations
@@ -24,8 +25,6 @@ import json
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -102,6 +101,19 @@ def long_table(results: dict) -> str:
     return "\n\n".join(parts)
 
 
+SAVED = ("rejection_score", "settled_formation_rms", "collided", "reform_failures",
+         "min_body_gap")  # per episode in results.json (seeds: consecutive from "seed")
+
+
+def compact(results, args) -> dict:
+    """``results.json``: per condition and policy, the :data:`SAVED` figures as lists over the
+    episodes (seeds ``seed``, ``seed + 1``, ...), 6 significant digits."""
+    return dict(episodes=args.episodes, seed=args.seed,
+                conditions={k: CONDITIONS[k] for k in args.conditions},
+                figures={c: {n: {k: [float(f"{r[k]:.6g}") for r in rows] for k in SAVED}
+                             for n, rows in by.items()} for c, by in results.items()})
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=100)
@@ -124,12 +136,7 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(text)
-    (out / "results.json").write_text(json.dumps(
-        dict(episodes=args.episodes, seed=args.seed,
-             conditions={k: CONDITIONS[k] for k in args.conditions},
-             rows={c: {n: [{k: v for k, v in r.items()} for r in rows]
-                       for n, rows in by.items()} for c, by in results.items()}), indent=1,
-        default=lambda x: float(x) if isinstance(x, np.floating) else str(x)))
+    (out / "results.json").write_text(json.dumps(compact(results, args), indent=0))
     print(text)
     print(f"wrote {out / 'table.md'} and {out / 'results.json'}")
 
