@@ -59,7 +59,8 @@ def test_residual_checkpoint_resume_and_evaluate(tmp_path):
     evaluate.main([str(out / "final"), "--compare", "reference", "observer", "--episodes", "2",
                    "--max-cycles", "60", "--out", str(tmp_path / "eval"), "--quiet"])
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
-    assert set(res["summary"]) == {"final", "reference", "observer"}
+    # the headroom rows (the privileged oracle, the no-disturbance floor) come with every table
+    assert set(res["summary"]) == {"final", "reference", "observer", "oracle", "floor"}
     for row in res["episodes_detail"]["final"]:
         assert row["steps"] == 60 and np.isfinite(row["formation_error"])
 
