@@ -43,8 +43,7 @@ def test_residual_checkpoint_resume_and_evaluate(tmp_path):
     resumed = train_residual.main(["--total-timesteps", "2000", "--out-dir", str(out),
                                    "--resume", *TINY])
     assert resumed.num_timesteps == steps
-    # final/ written again: under new names (the old ones stay until config.json switches)
-    again = _vecnorm(checkpoints.model_dir_policy(out / "final")["vecnormalize_path"])
+    again = _vecnorm(out / "final" / "vecnormalize.npz")
     assert np.array_equal(again.obs_rms.mean, saved.obs_rms.mean)
     assert np.array_equal(again.obs_rms.var, saved.obs_rms.var)
     assert again.obs_rms.count == saved.obs_rms.count
@@ -54,12 +53,13 @@ def test_residual_checkpoint_resume_and_evaluate(tmp_path):
     more = train_residual.main(["--total-timesteps", "3500", "--out-dir", str(out),
                                 "--resume", *TINY])
     assert more.num_timesteps >= 3500 and more.num_timesteps - steps < 3500
-    later = _vecnorm(checkpoints.model_dir_policy(out / "final")["vecnormalize_path"])
+    later = _vecnorm(out / "final" / "vecnormalize.npz")
     assert later.obs_rms.count > saved.obs_rms.count
 
     evaluate.main([str(out / "final"), "--compare", "reference", "observer", "--episodes", "2",
                    "--max-cycles", "60", "--out", str(tmp_path / "eval"), "--quiet"])
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
+    # the headroom rows (the privileged oracle, the no-disturbance floor) come with every table
     assert set(res["summary"]) == {"final", "reference", "observer", "oracle", "floor"}
     for row in res["episodes_detail"]["final"]:
         assert row["steps"] == 60 and np.isfinite(row["formation_error"])
@@ -84,7 +84,7 @@ def test_leader_training_and_evaluate(tmp_path, fast_shared_scenario):
     # the saved policy chooses only capable robots when masked
     w = LeaderSelectWrapper(str(scenario))
     obs, _ = w.reset(seed=3)
-    saved = checkpoints.load_model_dir(MaskablePPO, out / "final")
+    saved = MaskablePPO.load(out / "final" / "model.zip", device="cpu")
     for _ in range(2):
         a, _ = saved.predict(obs, action_masks=w.action_masks(), deterministic=True)
         assert w.action_masks()[int(a)]
