@@ -53,8 +53,9 @@ def _evaluate(model_dir, tmp_path):
 
 def test_shipped_models_hold_no_pickle():
     assert sorted(p.name for p in MODELS.rglob("*") if p.is_file()) == [
-        "config.json", "config.json", "config.json", "model.zip", "model.zip", "model.zip",
-        "vecnormalize.npz"]  # residual, leader and leader_seed2
+        "config.json", "config.json", "config.json", "config.json", "model.zip", "model.zip",
+        "model.zip", "model.zip", "vecnormalize.npz"]  # residual, leader, leader_seed2 and
+    # leader_lookahead (issue 25: docs/leader.md)
     cfg = json.loads((MODELS / "residual" / "config.json").read_text())
     assert set(cfg["files"]) == {"model.zip", "vecnormalize.npz"}
 
