@@ -19,7 +19,7 @@ wrappers.register_gym_envs()
 
 __all__ = ["ReferencePolicy", "Scenario", "Simulation", "builtin_scenarios", "env",
            "generate_scenario", "load_scenario", "parallel_env", "wrappers"]
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # Batched envs for training (issue 5); the SB3 VecEnv imports stable-baselines3 on first use.
 from formation_env.envs.batched import BatchedFormationEnv, make_sb3_vec_env  # noqa: E402
