@@ -125,3 +125,36 @@ def test_scenario_errors_name_the_full_path_and_the_working_directory(tmp_path, 
         formation_env.load_scenario("missing.toml")
     with pytest.raises(ValueError, match=r"^paper\.toml|^scenario"):  # built-ins keep their name
         formation_env.load_scenario("paper", dt=-1)
+
+
+def test_training_progress_stops_at_the_total_and_prints_learning_figures():
+    from types import SimpleNamespace
+
+    from training import train_residual
+
+    class Bar:
+        def __init__(self, total=None):
+            self.n, self.total = 0, total
+
+        def update(self, k):
+            self.n += k
+
+        def close(self):
+            pass
+
+    class Base:  # SB3's ProgressBarCallback's interface, as the capped bar uses it
+        def _on_training_start(self):
+            self.pbar = Bar()
+
+    cb = train_residual.capped_progress_bar(Base, 150_000)
+    cb.training_env = SimpleNamespace(num_envs=96)  # slots: 150,000 is no multiple of 96
+    cb._on_training_start()
+    for _ in range(1664):  # 159,744 slot-steps, the whole last rollout
+        cb._on_step()
+    assert cb.pbar.n == 150_000 and cb.pbar.total == 150_000
+    model = SimpleNamespace(num_timesteps=4096, ep_info_buffer=[{"r": 1.0, "l": 800},
+                                                                 {"r": 0.5, "l": 400}])
+    assert train_residual.learning_line(model) == (
+        "step 4,096: mean episode return 0.750, length 600 (2 recent episodes)")
+    model.ep_info_buffer = []
+    assert "no episode finished yet" in train_residual.learning_line(model)

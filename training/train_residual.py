@@ -100,6 +100,41 @@ def parse_args(argv=None) -> Args:
     return cli.parse(Args, __doc__.split("\n\n")[0], argv)
 
 
+def learning_line(model) -> str:
+    """One line of learning figures: steps so far, the mean episode return and length over
+    SB3's recent episodes (its ``ep_info_buffer``), and the wall time."""
+    episodes = list(model.ep_info_buffer or [])
+    if not episodes:
+        return f"step {model.num_timesteps:,}: no episode finished yet"
+    ret = sum(e["r"] for e in episodes) / len(episodes)
+    length = sum(e["l"] for e in episodes) / len(episodes)
+    return (f"step {model.num_timesteps:,}: mean episode return {ret:.3f}, length "
+            f"{length:.0f} ({len(episodes)} recent episodes)")
+
+
+def capped_progress_bar(base, total: int):
+    """SB3's progress bar, counting at most ``total`` steps: PPO collects whole rollouts
+    (``n_steps x slots``), so its last one goes past ``total_timesteps`` and SB3's bar
+    overshot (159,744 / 150,000)."""
+
+    class CappedProgressBar(base):
+        def _on_training_start(self):
+            super()._on_training_start()
+            bar = type(self.pbar)
+            self.pbar.close()  # SB3's, sized for whole rollouts: one of the same kind, capped
+            self.pbar = bar(total=total)
+            self.counted = 0
+
+        def _on_step(self):
+            step = min(self.training_env.num_envs, total - self.counted)
+            if step > 0:
+                self.pbar.update(step)
+                self.counted += step
+            return True
+
+    return CappedProgressBar()
+
+
 def _training_reward_wrapper():
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
@@ -279,12 +314,14 @@ def main(argv=None):
             env = self.model.get_env()
             self.logger.record("train/wall_time", prior_wall + time.time() - start_wall)
             self.logger.record("residual/obs_rms_count", float(env.obs_rms.count))
+            if args.progress:  # a learning figure per rollout, while training
+                print(learning_line(self.model), file=sys.stderr, flush=True)
 
     callbacks = [checkpoints.make_callback(ckpt_dir, args.checkpoint_every, steps_done,
                                            vecnormalize=True, extra=ckpt_extra), Log()]
-    if args.progress:
-        callbacks.append(ProgressBarCallback())
     remaining = max(args.total_timesteps - steps_done, 0)
+    if args.progress:
+        callbacks.append(capped_progress_bar(ProgressBarCallback, remaining))
     if remaining:
         model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
                     tb_log_name="ppo")
