@@ -419,6 +419,8 @@ def main(argv=None) -> int:
         kinds = [kind_of(p) for p in policies]
         if args.scenario is not None and args.scenario not in FAMILIES:
             formation_env.load_scenario(args.scenario)
+    except checkpoints.CheckpointError:
+        raise  # run_cli's "error: <path>: ..." line, exit status 2
     except ValueError as exc:
         raise SystemExit(f"error: {' '.join(str(exc).split())}") from None
     leader = any(k in ("rule", "leader") for k in kinds)
