@@ -43,7 +43,8 @@ def test_residual_checkpoint_resume_and_evaluate(tmp_path):
     resumed = train_residual.main(["--total-timesteps", "2000", "--out-dir", str(out),
                                    "--resume", *TINY])
     assert resumed.num_timesteps == steps
-    again = _vecnorm(out / "final" / "vecnormalize.npz")
+    # final/ written again: under new names (the old ones stay until config.json switches)
+    again = _vecnorm(checkpoints.model_dir_policy(out / "final")["vecnormalize_path"])
     assert np.array_equal(again.obs_rms.mean, saved.obs_rms.mean)
     assert np.array_equal(again.obs_rms.var, saved.obs_rms.var)
     assert again.obs_rms.count == saved.obs_rms.count
@@ -53,7 +54,7 @@ def test_residual_checkpoint_resume_and_evaluate(tmp_path):
     more = train_residual.main(["--total-timesteps", "3500", "--out-dir", str(out),
                                 "--resume", *TINY])
     assert more.num_timesteps >= 3500 and more.num_timesteps - steps < 3500
-    later = _vecnorm(out / "final" / "vecnormalize.npz")
+    later = _vecnorm(checkpoints.model_dir_policy(out / "final")["vecnormalize_path"])
     assert later.obs_rms.count > saved.obs_rms.count
 
     evaluate.main([str(out / "final"), "--compare", "reference", "observer", "--episodes", "2",
@@ -84,7 +85,7 @@ def test_leader_training_and_evaluate(tmp_path, fast_shared_scenario):
     # the saved policy chooses only capable robots when masked
     w = LeaderSelectWrapper(str(scenario))
     obs, _ = w.reset(seed=3)
-    saved = MaskablePPO.load(out / "final" / "model.zip", device="cpu")
+    saved = checkpoints.load_model_dir(MaskablePPO, out / "final")
     for _ in range(2):
         a, _ = saved.predict(obs, action_masks=w.action_masks(), deterministic=True)
         assert w.action_masks()[int(a)]
