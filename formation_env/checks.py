@@ -77,8 +77,8 @@ def agent_actions(actions, agents: list[str]) -> np.ndarray:
     missing = [a for a in agents if a not in actions]
     unknown = [a for a in actions if a not in agents]
     if missing and unknown:  # e.g. robots' display names ("red") for the agent names
-        raise ValueError(f"actions: unknown agent {unknown[0]!r} and missing agent "
-                         f"{missing[0]!r}; the agents are {agents} (the scenario's robot "
+        raise ValueError(f"actions: missing agent {missing[0]!r} and unknown agent "
+                         f"{unknown[0]!r}; the agents are {agents} (the scenario's robot "
                          f"names are display names)")
     if missing:
         raise ValueError(f"actions: missing agent {missing[0]!r} (every agent in {agents} "

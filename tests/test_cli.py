@@ -107,7 +107,7 @@ def test_display_names_as_agents_are_explained():
 
     env = formation_env.parallel_env("paper")
     env.reset(seed=0)
-    with pytest.raises(ValueError, match="unknown agent 'red' and missing agent 'robot_0'.*"
+    with pytest.raises(ValueError, match="missing agent 'robot_0' and unknown agent 'red'.*"
                                          "display names"):
         env.step({n: np.zeros(2) for n in ("red", "green", "pink")})
 
