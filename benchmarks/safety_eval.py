@@ -407,26 +407,35 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed0", type=int, default=30000)
     parser.add_argument("--only", default=None, help="cases whose name contains this")
+    parser.add_argument("--skip-cases", action="store_true")
     parser.add_argument("--skip-random", action="store_true")
     parser.add_argument("--skip-cost", action="store_true")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--table-only", action="store_true",
                         help="rewrite OUT/table.md from OUT/results.json")
+    parser.add_argument("--update", action="store_true",
+                        help="keep OUT/results.json and replace only what this run measures")
+    parser.add_argument("--random-only", default=None,
+                        help="random-action scenarios whose name contains this")
     args = parser.parse_args(argv)
     if args.table_only:
         write_table(json.loads((args.out / "results.json").read_text()), args.out / "table.md")
         return None
     seeds = np.arange(args.seed0, args.seed0 + args.episodes)
     results = {"cases": {}, "seeds": [int(seeds[0]), int(seeds[-1])]}
+    if args.update:  # a partial re-run: what it does not measure stays as stored
+        results = json.loads((args.out / "results.json").read_text())
     for name, case in CASES.items():
-        if args.only and args.only not in name:
+        if args.skip_cases or (args.only and args.only not in name):
             continue
         res = run_case(scenario_of(*case), seeds)
         results["cases"][name] = dict(summary=summary(res), **res)
         print(name, json.dumps(results["cases"][name]["summary"]), flush=True)
     if not args.skip_random:
-        results["random_actions"] = {}
+        results.setdefault("random_actions", {})
         for name in formation_env.scenario.builtin_scenarios():
+            if args.random_only and args.random_only not in name:
+                continue
             r = random_actions(name, seeds)
             results["random_actions"][name] = r
             print("random actions", name, json.dumps(r), flush=True)
