@@ -11,7 +11,8 @@ formation's direction (its "swing"), the peak reference speed over the cruise sp
 reference point's path loops (its heading leaves +-90 degrees of the formation's: a path that
 stays within them cannot cross itself), and the settling times of the formation error below
 0.05 m against the current references and against the final slots.  Per episode: body
-collisions, the closest approach, the least barrier value and the braking fallbacks.
+collisions, the closest approach, the least barrier value and the robot-steps whose filter
+problem was infeasible (the least-violation fallback acted).
 
 Then ``SafetyFilterWrapper`` under uniformly random actions on every built-in scenario, and the
 filter's cost per batched step at ``B = 1024``.  Usage::
@@ -301,7 +302,7 @@ def random_actions(name, seeds, max_steps=None):
     while alive.any():
         _, _, term, trunc, infos = env.step(rng.uniform(-1, 1, (B, env.num_robots, 2)))
         collided |= alive & infos["collision"]
-        braked += np.where(alive, infos["safety_infeasible"].sum(-1), 0)
+        braked += np.where(alive, (~infos["filter_feasible"]).sum(-1), 0)
         intervened += np.where(alive, infos["safety_intervened"].sum(-1), 0)
         h_min = np.where(alive, np.minimum(h_min, infos["barrier"]), h_min)
         alive &= ~(term | trunc)
@@ -361,12 +362,14 @@ def _fmt(x, digits=2):
 
 def write_table(results, path: Path):
     """``table.md``: the per-case summaries, the random-action runs and the cost."""
-    lines = ["| case | collisions | closest bodies gap [m] | least barrier h | fallback "
-             "robot-steps | old leader's least v [m/s] | old leader's swing [deg] | largest "
-             "swing [deg] | peak v_r / cruise | loops | per-switch targets | settled (current "
-             "refs) [s] | at final slots, median / max [s] | planned transition, median / max "
-             "[s] | its slowest move's bound, median [s] | switches during a transition, longest "
-             "wait [s] |",
+    columns = ["case", "collisions", "closest bodies gap [m]", "least barrier h",
+               "infeasible robot-steps (fallback)", "old leader's least v [m/s]",
+               "old leader's swing [deg]", "largest swing [deg]", "peak v_r / cruise", "loops",
+               "per-switch targets", "settled (current refs) [s]",
+               "at final slots, median / max [s]", "planned transition, median / max [s]",
+               "its slowest move's bound, median [s]",
+               "switches during a transition, longest wait [s]"]
+    lines = ["| " + " | ".join(columns) + " |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, case in results.get("cases", {}).items():
         m = case["summary"]
@@ -386,7 +389,8 @@ def write_table(results, path: Path):
             f"{settle} | {arrive} | {plan} | {bound} | {m['restarts']}, {wait} |")
     if "random_actions" in results:
         lines += ["", "| scenario (uniform random actions, SafetyFilterWrapper) | episodes with a "
-                  "collision | episodes with a fallback | fallback robot-steps | robot-steps "
+                  "collision | episodes with an infeasible step | infeasible robot-steps "
+                  "(fallback) | robot-steps "
                   "changed | least barrier h |", "|---|---|---|---|---|---|"]
         for name, r in results["random_actions"].items():
             seeds = ", ".join(str(x) for x in r["collided_seeds"]) or "none"

@@ -133,6 +133,26 @@ def barrier_values(state, d, barrier: Barrier):
                         barrier)[0]
 
 
+def violation_cost(state, d, barrier: Barrier):
+    """The safe-RL cost of every robot ``(..., N)``: ``max(-h_i, 0)`` with ``h_i`` the least
+    barrier value (:func:`pair_barrier`) over the pairs robot ``i`` is in, from robot states
+    ``(..., N, 5)``.  It is 0 exactly while the robot's every pair is in the barrier's safe
+    set (the pair can still stop short of ``D_s``), and grows with how far inside the set's
+    complement the pair is [m/s, the units of ``h``].  A measure of the state, not of the
+    action, so it means the same with and without the filter (docs/safety.md, "Safe-RL
+    interface").  One robot has no pair: cost 0."""
+    state = np.asarray(state, dtype=float)
+    N = state.shape[-2]
+    if N < 2:
+        return np.zeros(state.shape[:-1])
+    h = barrier_values(state, d, barrier)
+    i, j = np.triu_indices(N, 1)
+    least = np.full(state.shape[:-1], np.inf)
+    for k in range(N):  # the pairs robot k is in: those with i == k or j == k
+        least[..., k] = h[..., (i == k) | (j == k)].min(-1)
+    return np.maximum(-least, 0.0)
+
+
 def solve_qp_2d(a_nom, G, g):
     """``argmin |a - a_nom|^2 s.t. G a <= g`` for ``a (..., 2)``, ``G (..., M, 2)``,
     ``g (..., M)``, exactly: the minimiser is the unconstrained point, a projection on one

@@ -43,6 +43,9 @@ Raw batched API: :class:`BatchedFormationEnv`
   ``pose (B, N, 3)``, ``velocity (B, N, 2)``, ``zone``, ``active_zone``, ``leader (B,)``
   indices (``-1``: no zone; names in ``zone_names``, robots ``robot_<i>``), ``min_separation``,
   ``collision``, ``formation_error``, ``task_led (B,)``, ``tracking_error (B, N)``,
+  ``cost (B, N)``, the safe-RL cost of each robot after the step (``max(-h_i, 0)``, ``h_i``
+  the least barrier value of its pairs, :func:`formation_env.core.safety.violation_cost`; 0
+  inside the barrier's safe set; docs/safety.md, "Safe-RL interface"),
   ``episode_step (B,)`` and ``switch_events``, a list of the step's leader switches (dicts with
   ``env``, ``time``, ``step``, ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader``).
 * ``action_fn(obs, actions) -> actions``: an optional hook applied to the actions before they
@@ -96,7 +99,7 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env import checks
-from formation_env.core import simulation, spec
+from formation_env.core import safety, simulation, spec
 from formation_env.scenario import Scenario, load_scenario
 
 ActionFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -191,6 +194,7 @@ class BatchedFormationEnv:
                      leader=info[2], min_separation=m["min_separation"],
                      collision=m["collision"], formation_error=m["formation_error"],
                      task_led=m["task_led"], tracking_error=m["tracking_error"],
+                     cost=safety.violation_cost(end, self.sim.d, self.sim.barrier),
                      episode_step=info[3], switch_events=events, final_obs=final,
                      _final_obs=terminated | truncated)
         self._obs = obs
@@ -239,6 +243,7 @@ class BatchedFormationEnv:
             formation_error=m["formation_error"],
             task_led=m["task_led"],
             tracking_error=m["tracking_error"],
+            cost=safety.violation_cost(state, sim.d, sim.barrier),
             episode_step=sim.steps.copy(),
             switch_events=events,
         )

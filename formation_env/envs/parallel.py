@@ -166,6 +166,10 @@ Each agent's info (a fresh dict every call) holds:
 ``min_separation``     smallest distance between reference points [m]
 ``collision``          any two robot bodies overlap (bool)
 ``tracking_error``     this robot's ``|P - P_ref|`` [m]
+``cost``               the safe-RL cost: ``max(-h_i, 0)``, ``h_i`` the least barrier value
+                       of the robot's pairs after the step (``core.safety.violation_cost``;
+                       0 inside the barrier's safe set; docs/safety.md, "Safe-RL interface";
+                       not the reward's cost of "Rewards")
 ``formation_error``    RMS follower shape error [m] (shared)
 ``task_led``           the active zone's task is led by a capable robot (bool)
 ``switch_events``      leader switches during this step: dicts with ``time``, ``step``,
@@ -238,7 +242,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from formation_env import checks
-from formation_env.core import measures, simulation, spec
+from formation_env.core import measures, safety, simulation, spec
 from formation_env.core.zones import NO_ZONE
 from formation_env.scenario import Scenario, load_scenario
 
@@ -449,6 +453,7 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         names = self.possible_agents
         state = sim.state[0].tolist()
         tracking = m["tracking_error"][0].tolist()
+        costs = safety.violation_cost(sim.state[0], sim.d, sim.barrier).tolist()
         shared = dict(
             zone=sim.zone_names[int(sim.current_zone[0])],
             active_zone=sim.zone_names[int(sim.active_zone[0])],
@@ -462,14 +467,14 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
             shared.update(zone=int(sim.current_zone[0]), active_zone=int(sim.active_zone[0]),
                           leader=int(sim.leader[0]))
             return {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
-                            tracking_error=err, switch_events=len(events))
-                    for a, row, err in zip(names, state, tracking, strict=True)}
+                            tracking_error=err, cost=cost, switch_events=len(events))
+                    for a, row, err, cost in zip(names, state, tracking, costs, strict=True)}
         switches = [dict(time=e["time"], step=e["step"], from_zone=e["from_zone"],
                          to_zone=e["to_zone"], old_leader=names[e["old_leader"]],
                          new_leader=names[e["new_leader"]]) for e in events]
         return {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
-                        tracking_error=err, switch_events=[dict(e) for e in switches])
-                for a, row, err in zip(names, state, tracking, strict=True)}
+                        tracking_error=err, cost=cost, switch_events=[dict(e) for e in switches])
+                for a, row, err, cost in zip(names, state, tracking, costs, strict=True)}
 
     def privileged(self) -> dict:
         """Privileged information of this episode, for an oracle, an asymmetric critic or a

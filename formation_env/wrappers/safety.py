@@ -13,13 +13,21 @@ It wraps
   ``infos[agent]["safety"]`` is a dict ``intervened`` (bool), ``correction`` (the action's
   change ``|a - a_policy|``, in action units), ``infeasible`` (braked: no action within the
   torque limit kept the barrier) and ``barrier`` (the least barrier value ``h`` over the pairs
-  before the step, >= 0 while safe);
+  before the step, >= 0 while safe); and ``infos[agent]["filter_feasible"]`` (bool: this
+  robot's QP was feasible this step; when not, the least-violation fallback acted) and
+  ``infos[agent]["filter_infeasible_steps"]`` (its infeasible steps in this episode, this one
+  included);
 * a :class:`formation_env.BatchedFormationEnv` (:class:`SafetyFilterBatchedEnv`): the infos gain
-  ``safety_intervened``, ``safety_correction``, ``safety_infeasible`` ``(B, N)`` and
-  ``barrier (B,)``;
+  ``safety_intervened``, ``safety_correction``, ``safety_infeasible``, ``filter_feasible``
+  (``= ~safety_infeasible``), ``filter_infeasible_steps`` (per episode, as above; an
+  autoreset environment starts again from 0) ``(B, N)`` and ``barrier (B,)``;
 * an SB3 ``VecEnv`` of robot slots, :func:`formation_env.make_sb3_vec_env`
   (:class:`SafetyFilterVecEnv`, a ``VecEnvWrapper``): each slot's info gets the robot's
   ``safety`` dict.
+
+The per-agent safe-RL ``cost`` of the infos (the barrier violation after the step, see
+:func:`formation_env.core.safety.violation_cost`) is the wrapped env's own, so it means the same
+with and without the filter; the intervention size is ``safety_correction``.
 
 Observations, rewards and episode ends are the wrapped env's.  Out-of-range actions are clipped
 into ``[-1, 1]`` first (as the env would); malformed actions raise the ``ValueError`` of
@@ -58,6 +66,11 @@ class SafetyFilterParallelEnv(BaseParallelWrapper):
                              f"{type(env).__name__}")
         self.interventions = 0  # robot-steps changed, since construction
         self.infeasible = 0  # robot-steps braked
+        self.episode_infeasible = np.zeros(len(env.unwrapped.possible_agents), int)
+
+    def reset(self, seed=None, options=None):
+        self.episode_infeasible = np.zeros(len(self.env.unwrapped.possible_agents), int)
+        return self.env.reset(seed=seed, options=options)
 
     def step(self, actions):
         sim = self.env.unwrapped.sim  # rebuilt when a reset overrides the scenario
@@ -66,12 +79,15 @@ class SafetyFilterParallelEnv(BaseParallelWrapper):
         safe, f = _filter(sim, arr[None])
         self.interventions += int(f.intervened.sum())
         self.infeasible += int(f.infeasible.sum())
+        self.episode_infeasible += f.infeasible[0]
         dtype = np.asarray(actions[agents[0]]).dtype
         dtype = dtype if dtype.kind == "f" else np.float32
         out = self.env.step({a: safe[0, i].astype(dtype) for i, a in enumerate(agents)})
         for i, a in enumerate(agents):
             if a in out[4]:
                 out[4][a]["safety"] = _robot_info(f, 0, i)
+                out[4][a]["filter_feasible"] = not bool(f.infeasible[0, i])
+                out[4][a]["filter_infeasible_steps"] = int(self.episode_infeasible[i])
         return out
 
 
@@ -85,6 +101,7 @@ class SafetyFilterBatchedEnv:
         self.env = env
         self.interventions = 0
         self.infeasible = 0
+        self.episode_infeasible = np.zeros((env.num_envs, env.num_robots), int)
 
     def __getattr__(self, name):
         return getattr(self.env, name)
@@ -94,7 +111,9 @@ class SafetyFilterBatchedEnv:
         return self.env
 
     def reset(self, seed=None, options=None):
-        return self.env.reset(seed=seed, options=options)
+        out = self.env.reset(seed=seed, options=options)
+        self.episode_infeasible[:] = 0
+        return out
 
     def step(self, actions):
         arr = checks.batch_actions(actions, self.env.num_envs, self.env.num_robots)
@@ -102,8 +121,12 @@ class SafetyFilterBatchedEnv:
         self.interventions += int(f.intervened.sum())
         self.infeasible += int(f.infeasible.sum())
         out = self.env.step(safe)
+        self.episode_infeasible += f.infeasible
         out[4].update(safety_intervened=f.intervened, safety_correction=f.correction,
-                      safety_infeasible=f.infeasible, barrier=f.h_min)
+                      safety_infeasible=f.infeasible, barrier=f.h_min,
+                      filter_feasible=~f.infeasible,
+                      filter_infeasible_steps=self.episode_infeasible.copy())
+        self.episode_infeasible[out[2] | out[3]] = 0  # autoreset: a new episode counts anew
         return out
 
 
