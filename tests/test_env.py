@@ -25,7 +25,7 @@ from pettingzoo.test import (
 )
 
 import formation_env
-from formation_env.core import spec
+from formation_env.core import safety, spec
 from formation_env.core.simulation import Simulation
 from formation_env.envs.parallel import FormationParallelEnv, env, parallel_env
 
@@ -279,7 +279,7 @@ def test_infos_hold_the_documented_figures():
     e = parallel_env("paper")
     obs, infos = e.reset(seed=0)
     keys = {"pose", "velocity", "zone", "active_zone", "leader", "min_separation", "collision",
-            "tracking_error", "formation_error", "task_led", "switch_events"}
+            "tracking_error", "formation_error", "task_led", "switch_events", "cost"}
     assert set(infos) == set(e.possible_agents)
     assert all(set(i) == keys for i in infos.values())
     assert infos["robot_0"]["pose"] == (-4.0, 0.0, 0.0)
@@ -299,8 +299,11 @@ def test_infos_hold_the_documented_figures():
         assert infos["robot_1"]["zone"] == (inside[0] if inside else None)
         assert infos["robot_2"]["leader"] == f"robot_{int(e.unwrapped.sim.leader[0])}"
         m = e.unwrapped.sim.measurements()
+        sim = e.unwrapped.sim
+        cost = safety.violation_cost(sim.state[0], sim.d, sim.barrier)
         for i, a in enumerate(e.possible_agents):
             assert infos[a]["tracking_error"] == pytest.approx(m["tracking_error"][0, i])
+            assert infos[a]["cost"] == cost[i] >= 0.0
     assert infos["robot_0"]["zone"] == "B"  # the centre entered B at t = 12.05 s
 
 
