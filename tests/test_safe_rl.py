@@ -83,7 +83,10 @@ def test_batched_cost_equals_the_parallel_envs(backend):
     B, steps = 3, 40
     rng = np.random.default_rng(5)
     actions = rng.uniform(-1, 1, (steps, B, 3, 2))
-    batched = formation_env.BatchedFormationEnv("paper_disturbed", B, backend=backend)
+    plain = formation_env.BatchedFormationEnv("paper_disturbed", B, backend=backend)
+    assert "cost" not in plain.reset(seed=0)[1]  # asked for only (it costs a pass over pairs)
+    batched = formation_env.BatchedFormationEnv("paper_disturbed", B, backend=backend,
+                                                safety_cost=True)
     _, infos = batched.reset(seed=10, options={"poses": POSES})
     np.testing.assert_allclose(infos["cost"], [[-H_CLOSE, -H_CLOSE, 0.0]] * B, atol=1e-12)
     singles = [formation_env.parallel_env("paper_disturbed", backend=backend) for _ in range(B)]

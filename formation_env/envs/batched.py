@@ -43,9 +43,11 @@ Raw batched API: :class:`BatchedFormationEnv`
   ``pose (B, N, 3)``, ``velocity (B, N, 2)``, ``zone``, ``active_zone``, ``leader (B,)``
   indices (``-1``: no zone; names in ``zone_names``, robots ``robot_<i>``), ``min_separation``,
   ``collision``, ``formation_error``, ``task_led (B,)``, ``tracking_error (B, N)``,
-  ``cost (B, N)``, the safe-RL cost of each robot after the step (``max(-h_i, 0)``, ``h_i``
-  the least barrier value of its pairs, :func:`formation_env.core.safety.violation_cost`; 0
-  inside the barrier's safe set; docs/safety.md, "Safe-RL interface"),
+  with ``safety_cost=True``, ``cost (B, N)``, the safe-RL cost of each robot after the step
+  (``max(-h_i, 0)``, ``h_i`` the least barrier value of its pairs,
+  :func:`formation_env.core.safety.violation_cost`; 0 inside the barrier's safe set;
+  docs/safety.md, "Safe-RL interface"; off by default: a pass over the pairs in numpy costs
+  ~15-25 % of a B = 1024 step),
   ``episode_step (B,)`` and ``switch_events``, a list of the step's leader switches (dicts with
   ``env``, ``time``, ``step``, ``from_zone``, ``to_zone``, ``old_leader``, ``new_leader``).
 * ``privileged() -> dict``: the true plant, friction and wheel disturbance of every
@@ -119,8 +121,14 @@ class BatchedFormationEnv:
 
     def __init__(self, scenario: str | Scenario = "paper", num_envs: int = 8,
                  max_cycles: int | None = None, action_fn: ActionFn | None = None,
-                 backend: str | None = None, **overrides):
+                 backend: str | None = None, safety_cost: bool = False, **overrides):
         num_envs = checks.positive_int(num_envs, "num_envs")
+        if not isinstance(safety_cost, bool):
+            raise ValueError(f"safety_cost: expected True or False, got "
+                             f"{checks.short(safety_cost)}")
+        # the safe-RL cost is a pairwise pass over the batch in numpy (~15-25 % of a fused step
+        # at B = 1024): computed only for the users who ask for it
+        self.safety_cost = safety_cost
         max_cycles = checks.max_cycles(max_cycles)
         if action_fn is not None and not callable(action_fn):
             raise ValueError(f"action_fn: expected None or a callable (obs, actions) -> actions, "
@@ -199,9 +207,10 @@ class BatchedFormationEnv:
                      leader=info[2], min_separation=m["min_separation"],
                      collision=m["collision"], formation_error=m["formation_error"],
                      task_led=m["task_led"], tracking_error=m["tracking_error"],
-                     cost=safety.violation_cost(end, self.sim.d, self.sim.barrier),
                      episode_step=info[3], switch_events=events, final_obs=final,
                      _final_obs=terminated | truncated)
+        if self.safety_cost:
+            infos["cost"] = safety.violation_cost(end, self.sim.d, self.sim.barrier)
         self._obs = obs
         return obs, rewards, terminated, truncated, infos
 
@@ -235,7 +244,7 @@ class BatchedFormationEnv:
     def _infos(self, m, events):
         sim = self.sim
         state = sim.state.copy()  # one copy (an autoreset rewrites rows of sim.state in place)
-        return dict(
+        infos = dict(
             pose=state[..., :3],
             velocity=state[..., 3:],
             zone=sim.current_zone.copy(),
@@ -246,10 +255,12 @@ class BatchedFormationEnv:
             formation_error=m["formation_error"],
             task_led=m["task_led"],
             tracking_error=m["tracking_error"],
-            cost=safety.violation_cost(state, sim.d, sim.barrier),
             episode_step=sim.steps.copy(),
             switch_events=events,
         )
+        if self.safety_cost:
+            infos["cost"] = safety.violation_cost(state, sim.d, sim.barrier)
+        return infos
 
 
 def _vec_env_class():
