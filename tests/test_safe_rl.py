@@ -102,7 +102,8 @@ def test_batched_cost_equals_the_parallel_envs(backend):
     assert seen > 0.0
 
     env = SafetyFilterWrapper(formation_env.BatchedFormationEnv("paper_disturbed", B,
-                                                                backend=backend))
+                                                                backend=backend,
+                                                                safety_cost=True))
     env.reset(seed=10, options={"poses": POSES})
     count = np.zeros((B, 3), int)
     for a in np.zeros((3, B, 3, 2)):
