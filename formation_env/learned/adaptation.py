@@ -32,6 +32,7 @@ import numpy as np
 from formation_env.core import control, spec
 from formation_env.core.robot import Plant, smooth_sign, wheel_speeds
 from formation_env.core.simulation import controller_from_observation
+from formation_env.policies.reference import act_on_agents
 from formation_env.scenario import load_scenario
 
 # per step, per robot: the observer's raw estimate, the nominal torque for the observed
@@ -214,13 +215,7 @@ class AdaptivePolicy:
         return action.astype(np.float32)
 
     def __call__(self, observations):
-        if isinstance(observations, Mapping):  # one environment: state sized (1, N)
-            names = list(observations)
-            if not names:
-                return {}
-            actions = self.act(np.stack([observations[a] for a in names])[None])[0]
-            return dict(zip(names, actions, strict=True))
-        return self.act(observations)
+        return act_on_agents(self.act, observations, batched=True)
 
 
 def load_adaptive_policy(directory, env=None, gains: Mapping | None = None) -> AdaptivePolicy:

@@ -29,7 +29,7 @@ import numpy as np
 from formation_env.core import spec
 from formation_env.core.robot import Plant
 from formation_env.core.simulation import controller_from_observation
-from formation_env.policies.reference import scenario_of, tuned_parameters
+from formation_env.policies.reference import act_on_agents, scenario_of, tuned_parameters
 from formation_env.scenario import load_scenario
 
 
@@ -97,10 +97,4 @@ class OraclePolicy:
         return np.clip(torque / limit, -1.0, 1.0).astype(np.float32)
 
     def __call__(self, observations):
-        if isinstance(observations, Mapping):
-            names = list(observations)
-            if not names:
-                return {}
-            actions = self.act(np.stack([observations[a] for a in names]))
-            return dict(zip(names, actions, strict=True))
-        return self.act(observations)
+        return act_on_agents(self.act, observations)

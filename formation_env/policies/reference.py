@@ -68,6 +68,20 @@ def barrier_filtered(source, torque):
         torque.shape)
 
 
+def act_on_agents(act, observations, batched: bool = False):
+    """A policy's ``__call__``: ``act`` on a dict of agent observations (one environment,
+    answered as a dict of actions; ``batched``: ``act`` takes a batch axis, the env's state being
+    sized ``(1, N)``) or on an array as it is."""
+    if not isinstance(observations, Mapping):
+        return act(observations)
+    names = list(observations)
+    if not names:
+        return {}
+    stacked = np.stack([observations[a] for a in names])
+    actions = act(stacked[None])[0] if batched else act(stacked)
+    return dict(zip(names, actions, strict=True))
+
+
 class ReferencePolicy:
     """The paper's controller as a policy: observations -> normalised wheel torques.
 
@@ -135,13 +149,7 @@ class ReferencePolicy:
         return barrier_filtered(self._source, torque)
 
     def __call__(self, observations):
-        if isinstance(observations, Mapping):
-            names = list(observations)
-            if not names:
-                return {}
-            actions = self.act(np.stack([observations[a] for a in names]))
-            return dict(zip(names, actions, strict=True))
-        return self.act(observations)
+        return act_on_agents(self.act, observations)
 
 
 class _StatefulPolicy(ReferencePolicy):
@@ -166,13 +174,7 @@ class _StatefulPolicy(ReferencePolicy):
         return self._state
 
     def __call__(self, observations):
-        if isinstance(observations, Mapping):  # one environment: state sized (1, N)
-            names = list(observations)
-            if not names:
-                return {}
-            actions = self.act(np.stack([observations[a] for a in names])[None])[0]
-            return dict(zip(names, actions, strict=True))
-        return self.act(observations)
+        return act_on_agents(self.act, observations, batched=True)
 
 
 class DisturbanceObserverPolicy(_StatefulPolicy):
