@@ -278,7 +278,8 @@ def test_reference_policy_on_batched_arrays():
 
 
 def test_infos_hold_the_documented_figures():
-    e = parallel_env("paper", info_mode="full")
+    assert "cost" not in parallel_env("paper").reset(seed=0)[1]["robot_0"]  # asked for only
+    e = parallel_env("paper", info_mode="full", safety_cost=True)
     obs, infos = e.reset(seed=0)
     keys = {"pose", "velocity", "zone", "active_zone", "leader", "min_separation", "collision",
             "tracking_error", "formation_error", "task_led", "switch_events", "cost"}

@@ -46,8 +46,9 @@ def test_cost_and_feasibility_in_the_infos(backend):
     the first step, the far robot's is not."""
     pytest.importorskip("numba") if backend == "numba" else None
     zero = {f"robot_{i}": np.zeros(2) for i in range(3)}
-    plain = formation_env.parallel_env("paper_disturbed", backend=backend)
-    env = SafetyFilterWrapper(formation_env.parallel_env("paper_disturbed", backend=backend))
+    plain = formation_env.parallel_env("paper_disturbed", backend=backend, safety_cost=True)
+    env = SafetyFilterWrapper(formation_env.parallel_env("paper_disturbed", backend=backend,
+                                                         safety_cost=True))
     for e in (plain, env):
         _, infos = e.reset(seed=3, options={"poses": POSES})
         np.testing.assert_allclose([infos[a]["cost"] for a in zero],
@@ -70,7 +71,8 @@ def test_cost_and_feasibility_in_the_infos(backend):
     env.reset(seed=3, options={"poses": POSES})
     _, _, _, _, infos = env.step(zero)
     assert infos["robot_0"]["filter_infeasible_steps"] == 1  # a reset counts anew
-    numeric = formation_env.parallel_env("paper_disturbed", backend=backend, info_mode="numeric")
+    numeric = formation_env.parallel_env("paper_disturbed", backend=backend, info_mode="numeric",
+                                       safety_cost=True)
     _, infos = numeric.reset(seed=3, options={"poses": POSES})
     assert isinstance(infos["robot_0"]["cost"], float)
 
@@ -89,7 +91,8 @@ def test_batched_cost_equals_the_parallel_envs(backend):
                                                 safety_cost=True)
     _, infos = batched.reset(seed=10, options={"poses": POSES})
     np.testing.assert_allclose(infos["cost"], [[-H_CLOSE, -H_CLOSE, 0.0]] * B, atol=1e-12)
-    singles = [formation_env.parallel_env("paper_disturbed", backend=backend) for _ in range(B)]
+    singles = [formation_env.parallel_env("paper_disturbed", backend=backend, safety_cost=True)
+               for _ in range(B)]
     for b, e in enumerate(singles):
         e.reset(seed=10 + b, options={"poses": POSES})
     seen = 0.0

@@ -171,10 +171,11 @@ them and TorchRL can turn them into tensors):
 ``min_separation``     smallest distance between reference points at this step [m]
 ``collision``          any two robot bodies overlap (bool)
 ``tracking_error``     this robot's ``|P - P_ref|`` [m]
-``cost``               the safe-RL cost: ``max(-h_i, 0)``, ``h_i`` the least barrier value
-                       of the robot's pairs after the step (``core.safety.violation_cost``;
-                       0 inside the barrier's safe set; docs/safety.md, "Safe-RL interface";
-                       not the reward's cost of "Rewards")
+``cost``               with ``safety_cost=True`` only: the safe-RL cost ``max(-h_i, 0)``,
+                       ``h_i`` the least barrier value of the robot's pairs after the step
+                       (``core.safety.violation_cost``; 0 inside the barrier's safe set;
+                       docs/safety.md, "Safe-RL interface"; not the reward's cost of
+                       "Rewards")
 ``formation_error``    RMS follower shape error [m] (shared)
 ``task_led``           the active zone's task is led by a capable robot (bool)
 ``switch_events``      the number of leader switches during this step (int)
@@ -285,9 +286,14 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
     }
 
     def __init__(self, scenario="paper", render_mode=None, max_cycles=None, backend=None,
-                 info_mode="numeric", **overrides):
+                 info_mode="numeric", safety_cost=False, **overrides):
         EzPickle.__init__(self, scenario, render_mode, max_cycles, backend, info_mode,
-                          **overrides)
+                          safety_cost, **overrides)
+        if not isinstance(safety_cost, bool):
+            raise ValueError(f"safety_cost: expected True or False, got "
+                             f"{checks.short(safety_cost)}")
+        # the safe-RL cost is numpy on tiny arrays, about half of a step: asked for, not default
+        self.safety_cost = safety_cost
         if info_mode not in INFO_MODES:
             raise ValueError(f"info_mode: expected one of {list(INFO_MODES)}, got "
                              f"{checks.short(info_mode)}")
@@ -463,7 +469,8 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         names = self.possible_agents
         state = sim.state[0].tolist()
         tracking = m["tracking_error"][0].tolist()
-        costs = safety.violation_cost(sim.state[0], sim.d, sim.barrier).tolist()
+        costs = (safety.violation_cost(sim.state[0], sim.d, sim.barrier).tolist()
+                 if self.safety_cost else None)
         shared = dict(
             zone=sim.zone_names[int(sim.current_zone[0])],
             active_zone=sim.zone_names[int(sim.active_zone[0])],
@@ -476,15 +483,20 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
         if self.info_mode == "numeric":  # fixed types: names as indices (see the docstring)
             shared.update(zone=int(sim.current_zone[0]), active_zone=int(sim.active_zone[0]),
                           leader=int(sim.leader[0]))
-            return {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
-                            tracking_error=err, cost=cost, switch_events=len(events))
-                    for a, row, err, cost in zip(names, state, tracking, costs, strict=True)}
-        switches = [dict(time=e["time"], step=e["step"], from_zone=e["from_zone"],
-                         to_zone=e["to_zone"], old_leader=names[e["old_leader"]],
-                         new_leader=names[e["new_leader"]]) for e in events]
-        return {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
-                        tracking_error=err, cost=cost, switch_events=[dict(e) for e in switches])
-                for a, row, err, cost in zip(names, state, tracking, costs, strict=True)}
+            infos = {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
+                             tracking_error=err, switch_events=len(events))
+                     for a, row, err in zip(names, state, tracking, strict=True)}
+        else:
+            switches = [dict(time=e["time"], step=e["step"], from_zone=e["from_zone"],
+                             to_zone=e["to_zone"], old_leader=names[e["old_leader"]],
+                             new_leader=names[e["new_leader"]]) for e in events]
+            infos = {a: dict(shared, pose=tuple(row[:3]), velocity=tuple(row[3:]),
+                             tracking_error=err, switch_events=[dict(e) for e in switches])
+                     for a, row, err in zip(names, state, tracking, strict=True)}
+        if costs is not None:
+            for a, cost in zip(names, costs, strict=True):
+                infos[a]["cost"] = cost
+        return infos
 
     def privileged(self) -> dict:
         """Privileged information of this episode, for an oracle, an asymmetric critic or a
@@ -561,10 +573,11 @@ class FormationParallelEnv(ParallelEnv, EzPickle):
 
 
 def parallel_env(scenario="paper", render_mode=None, max_cycles=None, backend=None,
-                 info_mode="numeric", **overrides):
+                 info_mode="numeric", safety_cost=False, **overrides):
     """The formation env as a PettingZoo ``ParallelEnv`` (see the module docstring)."""
     return FormationParallelEnv(scenario, render_mode=render_mode, max_cycles=max_cycles,
-                                backend=backend, info_mode=info_mode, **overrides)
+                                backend=backend, info_mode=info_mode, safety_cost=safety_cost,
+                                **overrides)
 
 
 class FormationAECEnv(parallel_to_aec_wrapper):
@@ -604,10 +617,10 @@ class FormationOrderEnforcingWrapper(OrderEnforcingWrapper):
 
 
 def env(scenario="paper", render_mode=None, max_cycles=None, backend=None,
-        info_mode="numeric", **overrides):
+        info_mode="numeric", safety_cost=False, **overrides):
     return FormationOrderEnforcingWrapper(FormationAECEnv(parallel_env(
         scenario, render_mode=render_mode, max_cycles=max_cycles, backend=backend,
-        info_mode=info_mode, **overrides)))
+        info_mode=info_mode, safety_cost=safety_cost, **overrides)))
 
 
 # ``formation_env.env`` is this factory, and it hides the module of the same name: give it the
